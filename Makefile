@@ -1,0 +1,41 @@
+# MLDT kit. Every target sets itself up: on a fresh clone, `make test` and `make reproduce` need only
+# Python >= 3.10, a C/C++ compiler and CMake (llama-cpp-python is built from source, ~6 minutes once).
+
+PYTHON ?= python3
+VENV   ?= .venv
+PY     := $(VENV)/bin/python
+# Portable llama.cpp build: the default native build crashes on AVX-512/AMX Xeons. Override on other CPUs,
+# e.g. `make test LLAMA_CMAKE_ARGS="-DGGML_NATIVE=ON"` (Apple Silicon) or
+# `LLAMA_CMAKE_ARGS="-DGGML_NATIVE=OFF -DGGML_AVX2=OFF -DGGML_FMA=OFF -DGGML_F16C=OFF -DGGML_BMI2=OFF"` (no AVX2).
+LLAMA_CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON
+PYTEST_ARGS ?=
+
+.PHONY: all venv install model test reproduce data bench finetune clean
+
+all: test
+
+$(PY):
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+
+venv: $(PY)
+
+# The stamp records that the kit and its [dev] extra are installed; it is redone when pyproject.toml changes.
+$(VENV)/.installed-dev: pyproject.toml | $(PY)
+	CMAKE_ARGS="$(LLAMA_CMAKE_ARGS)" $(PY) -m pip install --quiet -e '.[dev]'
+	touch $@
+
+install: $(VENV)/.installed-dev
+
+model: | $(PY)
+	$(PY) fetch.py smollm2-135m
+
+test: install model
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+reproduce: install model
+	$(PY) -m cli reproduce
+
+clean:
+	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -1,0 +1,47 @@
+"""The `mldt` command line: one entry point that dispatches to the kit's modules.
+
+Each module that offers commands defines `register(subparsers)`, adding its subcommands with
+`set_defaults(run=function)`; the function takes the parsed arguments and returns an exit code.
+Modules import their heavy dependencies lazily, so `mldt --help` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "tune", "grade"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mldt", description="MLDT reproduction kit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMAND_MODULES:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as err:
+            if err.name == name:      # that part of the kit is not there yet
+                continue
+            raise
+        module.register(sub)
+    reproduce = sub.add_parser("reproduce", help="rebuild the paper's tables (the main job)")
+    reproduce.set_defaults(run=_reproduce_missing)
+    return parser
+
+
+def _reproduce_missing(args) -> int:
+    print("error: `mldt reproduce` is not implemented yet (it lands with evaluate.py)", file=sys.stderr)
+    return 2
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "run", None):
+        parser.print_help()
+        return 2
+    return int(args.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
