@@ -1,0 +1,816 @@
+"""The world: VirtualHome scene graphs, the plan executor, goal checking, the oracle planner, min-steps.
+
+Everything else measures plans with this module. It knows nothing of LLMs or files.
+
+* `Scene.from_graph(graph)` loads a graph in VirtualHome's JSON shape (`nodes` with id, class_name,
+  category, properties, states; `edges` with from_id, relation_type, to_id), validates it (every
+  problem is reported at once in `SceneError.problems`, each naming the node or edge at fault) and
+  indexes it (per node and relation, outgoing and incoming, in edge order). A Scene is immutable;
+  `to_graph()` gives the JSON back. Duplicate edges are merged, as VirtualHome's edge set does.
+* `parse_line` reads one script line (`[walk] <kitchen> (50)`, `[putin] <plate> (333) <dishwasher>
+  (152)`, ids also in the dataset form `(1.319)`, an optional leading `<char0>`) into a `Step`, or
+  returns a `ScriptError`; it never raises.
+* `execute(scene, plan, goal, rules)` runs a plan under one of two rule sets (the per-action rules are
+  in `rules.py`, whose docstring lists every relaxation and bug fix):
+  - `mldt` (default): what the paper's numbers mean, VirtualHome's rules with the relaxations the
+    paper's Unity runs imply; only the 7 MLDT actions (+ `find` = walk); any failed step ends the plan
+    as not executable;
+  - `vh`: VirtualHome's evolving-graph rules (EAI fork) with the known bugs fixed and the whole
+    vocabulary; failures typed as the Embodied Agent Interface does: an `additional_step` failure is
+    skipped and execution goes on, every other failure is fatal.
+  The goal is checked before the first step and after every successful step; with `stop_at_goal` the
+  run stops as soon as it holds (the paper's protocol), so later lines never run. The scene is never
+  mutated: execution works on a copy-on-write `rules.State`.
+* Error types: `parse`, `unknown_action`, `unknown_object` (unknown id, or a name that does not match
+  the id's class: `[grab] <apple> (12)` where 12 is a plate), `affordance`, `missing_step`,
+  `wrong_order` (a missing precondition that held in some earlier state, the initial one included),
+  `additional_step`. Messages are VirtualHome's, with its ` when executing "[GRAB] <tea> (2000) [2]"`
+  suffix (k = 1-based plan line).
+* Goals are LID dicts (`inside_pancake_158: 1`, `on_plate_123: 2`, `closed_158: 1`, `turnon_158: 1`,
+  and `offon_`, `offinside_`, `holds_`, `close_`, `sit_`, `open_`, `turnoff_`), counted as MLDT's
+  `check_progress` does: class-level, over any instance, pre-existing placements included. A class
+  name may contain `_` (VirtualHome 1.0 names): the kind is the first field, the id the last.
+  `goal_status` maps key -> (met, required); the negated kinds (`offon_`, `offinside_`) give
+  (1, 1) when no such edge exists and (0, 1) otherwise. GCR = sum(min(met, required)) /
+  sum(required), 1.0 when nothing is required.
+* `oracle(scene, goal)`: a shortest plan in MLDT's canonical subtask shapes (one grab and one put per
+  object: `walk <room>; grab` or `walk <c>; open; grab; close`, then `walk <t>; putback` or `walk <t>;
+  open; putin; close`; `switchon` last in its group), planned group by group (target ids in
+  first-appearance order, mldt.py's goal-level rule) on one evolving state and verified by executing
+  it under `mldt` rules. Instances: never one already at its target; those not in a container first
+  (4/6 steps instead of 6/8), then those not inside a switchable appliance, then by id. Opening a
+  switched-on appliance fails under `mldt` (as in VirtualHome), and the oracle never does it: when a
+  group must take an object out of an appliance an earlier group switches on, other group orders are
+  tried, and as a last resort those switch-ons move to the end of the plan. `subgoal_plans_compose`
+  says whether per-subgoal oracle plans, each planned alone, concatenate to a success (false exactly
+  in that case). `min_steps` is the paper's complexity formula (mldt-protocol 7.5); the oracle plan
+  has that length whenever the formula's assumptions hold (containers start closed, no instance at its
+  target or inside a switchable appliance, every switched-on target also receives an object).
+
+`OracleError` when no plan exists: too few free instances, a putin target that cannot be opened, a
+goal kind other than on/inside/closed/turnon.
+# CORE READY
+"""
+from __future__ import annotations
+
+import copy
+import itertools
+import re
+from dataclasses import dataclass, field
+from collections.abc import Iterable, Mapping
+from typing import NamedTuple, Union
+
+import rules
+from rules import ARITY, MLDT_ACTIONS, PROPERTIES, RELATIONS, ROOMS_CATEGORY, STATES, UNSUPPORTED, State
+
+RULE_SETS = ("mldt", "vh")
+ERROR_TYPES = ("parse", "unknown_action", "unknown_object", "affordance", "missing_step", "wrong_order",
+               "additional_step")
+_EAI_TYPE = {"A": "affordance", "S": "additional_step", "U": "unknown_object", "M": "missing_step"}
+MAX_EPISODE_LENGTH = 1000   # MLDT's max_episode_length
+
+
+class SceneError(ValueError):
+    """A graph that cannot be loaded; `.problems` lists every problem, each naming its node or edge."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = list(problems)
+        shown = "; ".join(self.problems[:10])
+        more = f" (and {len(self.problems) - 10} more)" if len(self.problems) > 10 else ""
+        super().__init__(f"invalid scene graph: {len(self.problems)} problem(s): {shown}{more}")
+
+
+class OracleError(ValueError):
+    """The oracle cannot plan this goal on this scene (the message says why)."""
+
+
+class _OrderError(OracleError):
+    """A plan step fails in this order of the subgoals; another order may work."""
+
+
+class GoalError(ValueError):
+    """A goal key that is not one of the LID/MLDT kinds."""
+
+
+# ---- scenes -------------------------------------------------------------------------------------------
+
+class Scene:
+    """An immutable, indexed VirtualHome environment graph. Build it with `Scene.from_graph`."""
+
+    __slots__ = ("_nodes", "_index", "_edges", "_out", "_inn", "_states", "_props", "_class", "_rooms",
+                 "_body_parts", "_by_class", "character_id", "_edge_set")
+
+    def __init__(self):
+        raise TypeError("use Scene.from_graph(graph)")
+
+    @classmethod
+    def from_graph(cls, graph: Mapping, validate: bool = True) -> "Scene":
+        """Load and index `graph`; raise SceneError listing every problem unless `validate` is False."""
+        problems: list[str] = []
+        if not isinstance(graph, Mapping) or not isinstance(graph.get("nodes"), list) \
+                or not isinstance(graph.get("edges"), list):
+            raise SceneError(["the graph must be a dict with a 'nodes' list and an 'edges' list"])
+        nodes, index = [], {}
+        for pos, raw in enumerate(graph["nodes"]):
+            node = _normalize_node(raw, pos, problems if validate else None)
+            if node is None:
+                continue
+            if node["id"] in index:
+                problems.append(f"node {node['id']} ({node['class_name']}): duplicate id {node['id']} "
+                                f"(nodes[{pos}] repeats nodes[{index[node['id']]}])")
+                continue
+            index[node["id"]] = len(nodes)
+            nodes.append(node)
+        edges: dict[tuple, None] = {}
+        for pos, raw in enumerate(graph["edges"]):
+            edge = _normalize_edge(raw, pos, index, problems if validate else None)
+            if edge is not None:
+                edges[edge] = None
+        scene = object.__new__(cls)
+        scene._build(tuple(nodes), index, tuple(edges))
+        if validate:
+            problems.extend(scene._structure_problems())
+            if problems:
+                raise SceneError(problems)
+        return scene
+
+    def _build(self, nodes: tuple, index: dict, edges: tuple) -> None:
+        self._nodes, self._index, self._edges = nodes, index, edges
+        self._edge_set = frozenset(edges)
+        out: dict[str, dict] = {rel: {} for rel in RELATIONS}
+        inn: dict[str, dict] = {rel: {} for rel in RELATIONS}
+        for src, rel, dst in edges:
+            out[rel].setdefault(src, {})[dst] = None
+            inn[rel].setdefault(dst, {})[src] = None
+        self._out, self._inn = out, inn
+        self._states = {n["id"]: frozenset(n["states"]) for n in nodes}
+        self._props = {n["id"]: frozenset(n["properties"]) for n in nodes}
+        self._class = {n["id"]: n["class_name"] for n in nodes}
+        self._rooms = frozenset(n["id"] for n in nodes if n.get("category") == ROOMS_CATEGORY)
+        self._body_parts = tuple(n["id"] for n in nodes if "BODY_PART" in n["properties"])
+        by_class: dict[str, list] = {}
+        for n in nodes:
+            by_class.setdefault(n["class_name"], []).append(n["id"])
+        self._by_class = {k: tuple(v) for k, v in by_class.items()}
+        chars = sorted(n["id"] for n in nodes if n["class_name"] == "character")
+        self.character_id = chars[0] if chars else None
+
+    def _structure_problems(self) -> list[str]:
+        problems = []
+        if self.character_id is None:
+            problems.append("no node has class_name 'character' (the agent)")
+        if not self._rooms:
+            problems.append("no node has category 'Rooms'")
+        state = State(self)
+        for n in self._nodes:
+            nid, states = n["id"], self._states[n["id"]]
+            if {"OPEN", "CLOSED"} <= states:
+                problems.append(f"node {nid} ({n['class_name']}): states has both OPEN and CLOSED")
+            if {"ON", "OFF"} <= states:
+                problems.append(f"node {nid} ({n['class_name']}): states has both ON and OFF")
+            if nid not in self._rooms and state.room_of(nid) is None:
+                problems.append(f"node {nid} ({n['class_name']}): no INSIDE path to a room")
+        return problems
+
+    # ---- queries ------------------------------------------------------------------------------------
+    def to_graph(self) -> dict:
+        """The VirtualHome JSON (a fresh copy): nodes in graph order, edges in edge order."""
+        return {"nodes": [_copy_node(n) for n in self._nodes],
+                "edges": [{"from_id": s, "relation_type": r, "to_id": t} for s, r, t in self._edges]}
+
+    def has_node(self, node_id: int) -> bool:
+        return node_id in self._index
+
+    def node(self, node_id: int) -> dict:
+        """A copy of the node's dict (KeyError if there is no such id)."""
+        return _copy_node(self._nodes[self._index[node_id]])
+
+    def node_ids(self) -> tuple[int, ...]:
+        return tuple(n["id"] for n in self._nodes)
+
+    def class_of(self, node_id: int) -> str:
+        return self._class[node_id]
+
+    def states_of(self, node_id: int) -> frozenset:
+        return self._states[node_id]
+
+    def properties_of(self, node_id: int) -> frozenset:
+        return self._props[node_id]
+
+    def ids_of_class(self, class_name: str) -> tuple[int, ...]:
+        """Every node of the class, in graph node order."""
+        return self._by_class.get(class_name, ())
+
+    @property
+    def rooms(self) -> tuple[int, ...]:
+        return tuple(n["id"] for n in self._nodes if n["id"] in self._rooms)
+
+    def is_room(self, node_id: int) -> bool:
+        return node_id in self._rooms
+
+    def targets(self, node_id: int, relation: str) -> tuple[int, ...]:
+        """Nodes that `node_id` has a `relation` edge to, in edge order."""
+        return tuple(self._out[relation].get(node_id, ()))
+
+    def sources(self, node_id: int, relation: str) -> tuple[int, ...]:
+        """Nodes with a `relation` edge to `node_id`, in edge order."""
+        return tuple(self._inn[relation].get(node_id, ()))
+
+    def inside_parents(self, node_id: int) -> tuple[int, ...]:
+        return self.targets(node_id, "INSIDE")
+
+    def room_of(self, node_id: int) -> int | None:
+        return State(self).room_of(node_id)
+
+    def location_of(self, node_id: int) -> int:
+        """MLDT's one INSIDE parent: the first non-room INSIDE parent (a container), else the room."""
+        return _location(State(self), node_id)
+
+    def object_locations(self, classes: Iterable[str]) -> list[tuple[int, int]]:
+        """(instance, location_of) for every instance of each class, classes in the order given."""
+        st = State(self)
+        return [(obj, _location(st, obj)) for c in classes for obj in self.ids_of_class(c)]
+
+    def __repr__(self) -> str:
+        return f"<Scene: {len(self._nodes)} nodes, {len(self._edges)} edges, character {self.character_id}>"
+
+
+def _copy_node(node: dict) -> dict:
+    out = dict(node)
+    out["properties"], out["states"] = list(node["properties"]), list(node["states"])
+    return out
+
+
+def _normalize_node(raw, pos: int, problems: list | None) -> dict | None:
+    if type(raw) is not dict and not isinstance(raw, Mapping):
+        if problems is not None:
+            problems.append(f"node {pos}: not a dict")
+        return None
+    bad = []
+    nid = raw.get("id")
+    if not isinstance(nid, int) or isinstance(nid, bool):
+        bad.append(f"id must be an int, got {nid!r}")
+    name = raw.get("class_name")
+    if not isinstance(name, str) or not name:
+        bad.append(f"class_name must be a non-empty string, got {name!r}")
+    if not isinstance(raw.get("category", ""), str):
+        bad.append(f"category must be a string, got {raw.get('category')!r}")
+    lists = {}
+    for key, known in (("properties", PROPERTIES), ("states", STATES)):
+        value = raw.get(key, [])
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            bad.append(f"{key} must be a list of strings, got {value!r}")
+            continue
+        upper = [v.upper() for v in value]
+        unknown = [v for v in upper if v not in known]
+        if unknown:
+            bad.append(f"unknown {key[:-1] if key == 'states' else 'property'} {', '.join(unknown)}"
+                       f" (known: {', '.join(sorted(known))})")
+        lists[key] = list(dict.fromkeys(upper))
+    if bad:
+        if problems is not None:
+            problems.extend(f"node {nid if isinstance(nid, int) else pos} ({name}): {b}" for b in bad)
+            return None
+        if "id" not in raw or "class_name" not in raw:
+            return None
+    node = {k: (copy.deepcopy(v) if isinstance(v, (dict, list)) else v) for k, v in raw.items()
+            if k not in lists}
+    node.update(lists)
+    node.setdefault("properties", [])
+    node.setdefault("states", [])
+    node.setdefault("category", "")
+    return node
+
+
+_RELATION_SET = frozenset(RELATIONS)
+
+
+def _normalize_edge(raw, pos: int, index: dict, problems: list | None) -> tuple | None:
+    if type(raw) is not dict and not isinstance(raw, Mapping):
+        if problems is not None:
+            problems.append(f"edge {pos}: not a dict")
+        return None
+    src, rel, dst = raw.get("from_id"), raw.get("relation_type"), raw.get("to_id")
+    if rel in _RELATION_SET and src in index and dst in index:      # the common case, fast
+        return (src, rel, dst)
+    rel_up = rel.upper() if isinstance(rel, str) else rel
+    bad = []
+    if rel_up not in RELATIONS:
+        bad.append(f"unknown relation {rel!r} (known: {', '.join(RELATIONS)})")
+    for what, nid in (("from_id", src), ("to_id", dst)):
+        if nid not in index:
+            bad.append(f"{what} {nid!r} is not a node id")
+    if bad:
+        if problems is not None:
+            problems.extend(f"edge {pos} ({src} {rel} {dst}): {b}" for b in bad)
+        return None
+    return (src, rel_up, dst)
+
+
+def _location(st: State, obj: int) -> int:
+    for parent in st.targets(obj, "INSIDE"):
+        if not st.is_room(parent):
+            return parent
+    room = st.room_of(obj)
+    if room is None:
+        raise KeyError(f"node {obj} has no INSIDE path to a room")
+    return room
+
+
+# ---- script lines -------------------------------------------------------------------------------------
+
+class Step(NamedTuple):
+    """One parsed script line: lower-case action and (name, id) arguments."""
+    action: str
+    args: tuple[tuple[str, int], ...]
+
+
+@dataclass(frozen=True)
+class ScriptError:
+    """A line that does not parse: `error_type` is `parse` or `unknown_action`."""
+    error_type: str
+    message: str
+    line: str
+
+
+_ACTION_RE = re.compile(r"^\[(\w+)\]")
+_PARAM_RE = re.compile(r"<(.+?)>\s*\((.+?)\)")
+_ID_RE = re.compile(r"(?:\d+\.)?(\d+)")
+_AGENT_RE = re.compile(r"^<char\d*>\s*", re.IGNORECASE)
+_PARSE_CACHE: dict[str, Union[Step, ScriptError]] = {}
+
+
+def parse_line(line: str) -> Union[Step, ScriptError]:
+    """Parse one script line (VirtualHome's grammar, ref 3.1). Never raises."""
+    if not isinstance(line, str):
+        return ScriptError("parse", "Cannot parse action", repr(line))
+    cached = _PARSE_CACHE.get(line)
+    if cached is not None:
+        return cached
+    result = _parse(line)
+    if len(_PARSE_CACHE) < 100_000:
+        _PARSE_CACHE[line] = result
+    return result
+
+
+def _parse(line: str) -> Union[Step, ScriptError]:
+    text = _AGENT_RE.sub("", line.strip())
+    match = _ACTION_RE.match(text)
+    if not match:
+        return ScriptError("parse", "Cannot parse action", line)
+    action = match.group(1).lower()
+    if action not in ARITY:
+        return ScriptError("unknown_action", f'Unknown action "{action.upper()}"', line)
+    args = []
+    for param in _PARAM_RE.finditer(text, match.end()):
+        id_match = _ID_RE.fullmatch(param.group(2).strip())
+        if not id_match:
+            return ScriptError("parse", f'Cannot parse instance id "{param.group(2)}"', line)
+        args.append((param.group(1).strip().lower().replace(" ", "_"), int(id_match.group(1))))
+    if len(args) != ARITY[action]:
+        return ScriptError("parse", f'Wrong number of parameters for "{action.upper()}". '
+                                    f"Got {len(args)}, expected {ARITY[action]}", line)
+    return Step(action, tuple(args))
+
+
+def script_lines(text: str) -> list[str]:
+    """The script lines of a multi-line VirtualHome program: VirtualHome skips every line without `[`
+    and every line starting with `#` (a program file's title and description lines)."""
+    return [line.strip() for line in text.splitlines() if "[" in line and not line.strip().startswith("#")]
+
+
+def format_step(step: Step) -> str:
+    """`[walk] <kitchen> (50)`; `[putin] <plate> (333) <dishwasher> (152)`; `[standup]`."""
+    return " ".join([f"[{step.action}]"] + [f"<{name}> ({nid})" for name, nid in step.args])
+
+
+def _render(step: Step, k: int) -> str:
+    return " ".join([f"[{step.action.upper()}]"] + [f"<{n}> ({i})" for n, i in step.args] + [f"[{k}]"])
+
+
+def _line(action: str, scene: Scene, *ids: int) -> str:
+    return format_step(Step(action, tuple((scene.class_of(i), i) for i in ids)))
+
+
+# ---- goals ----------------------------------------------------------------------------------------------
+
+class GoalKey(NamedTuple):
+    key: str
+    kind: str               # on inside offon offinside holds close sit turnon turnoff open closed
+    cls: str | None         # object class (on/inside/offon/offinside/holds/close)
+    src: int | None         # the character (holds/close/sit)
+    target: int             # target / state node / sit target
+
+
+_EDGE_KINDS = {"on": "ON", "inside": "INSIDE", "offon": "ON", "offinside": "INSIDE"}
+_STATE_KINDS = {"turnon": "ON", "turnoff": "OFF", "open": "OPEN", "closed": "CLOSED"}
+
+
+def parse_goal_key(key: str) -> GoalKey:
+    parts = key.split("_") if isinstance(key, str) else []
+    kind = parts[0].lower() if parts else ""
+    try:
+        if kind in _STATE_KINDS and len(parts) == 2:
+            return GoalKey(key, kind, None, None, int(parts[1]))
+        if kind == "sit" and len(parts) == 3:
+            return GoalKey(key, kind, None, int(parts[1]), int(parts[2]))
+        if kind in _EDGE_KINDS and len(parts) >= 3:
+            return GoalKey(key, kind, "_".join(parts[1:-1]), None, int(parts[-1]))
+        if kind in ("holds", "close") and len(parts) >= 3:
+            return GoalKey(key, kind, "_".join(parts[1:-1]), int(parts[-1]), int(parts[-1]))
+    except ValueError:
+        pass
+    raise GoalError(f"goal key {key!r} is not one of on_<class>_<id>, inside_<class>_<id>, closed_<id>, "
+                    f"turnon_<id>, turnoff_<id>, open_<id>, offon_/offinside_<class>_<id>, "
+                    f"holds_/close_<class>_<char id>, sit_<char id>_<id>")
+
+
+def _parse_goal(goal: Mapping[str, int]) -> tuple[tuple[GoalKey, int], ...]:
+    return tuple((parse_goal_key(k), int(v)) for k, v in goal.items())
+
+
+def _count(st: State, gk: GoalKey, required: int) -> tuple[int, int]:
+    kind = gk.kind
+    if kind in _STATE_KINDS:
+        states = st._states.get(gk.target, frozenset())
+        return (1 if _STATE_KINDS[kind] in states else 0), required
+    if kind in _EDGE_KINDS:
+        classes = st.scene._class
+        n = sum(1 for s in st.sources(gk.target, _EDGE_KINDS[kind])
+                if classes.get(s) == gk.cls or str(s) == gk.cls)
+        if kind.startswith("off"):
+            return (1 if n == 0 else 0), 1
+        return n, required
+    if kind == "sit":
+        return (1 if st.has_edge(gk.src, "SITTING", gk.target) else 0), required
+    rels = ("HOLDS_RH", "HOLDS_LH") if kind == "holds" else ("CLOSE",)
+    classes = st.scene._class
+    return sum(1 for rel in rels for t in st.targets(gk.src, rel) if classes.get(t) == gk.cls), required
+
+
+def _status(st: State, keys) -> dict[str, tuple[int, int]]:
+    return {gk.key: _count(st, gk, req) for gk, req in keys}
+
+
+def _met(st: State, keys) -> bool:
+    for gk, req in keys:
+        met, need = _count(st, gk, req)
+        if met < need:
+            return False
+    return True
+
+
+def check_goal(graph_or_scene, goal: Mapping[str, int]) -> dict[str, tuple[int, int]]:
+    """key -> (met count, required count) on a Scene, a graph dict or an Execution's final state."""
+    if isinstance(graph_or_scene, Execution):
+        st = graph_or_scene._state
+    elif isinstance(graph_or_scene, State):
+        st = graph_or_scene
+    else:
+        scene = graph_or_scene if isinstance(graph_or_scene, Scene) else \
+            Scene.from_graph(graph_or_scene, validate=False)
+        st = State(scene)
+    return _status(st, _parse_goal(goal))
+
+
+def goal_met(status: Mapping[str, tuple[int, int]]) -> bool:
+    return all(met >= need for met, need in status.values())
+
+
+def goal_recall(status: Mapping[str, tuple[int, int]]) -> float:
+    """Goal-condition recall: the fraction of required goal counts met."""
+    need = sum(n for _, n in status.values())
+    return sum(min(m, n) for m, n in status.values()) / need if need else 1.0
+
+
+# ---- execution --------------------------------------------------------------------------------------
+
+@dataclass
+class Execution:
+    """The outcome of `execute`. `skipped` lists (plan index, error type, message) of the non-fatal
+    `additional_step` failures that `vh` rules skip."""
+    executable: bool
+    success: bool
+    steps_run: int
+    failed_step: int | None
+    error_type: str | None
+    message: str | None
+    goal_status: dict[str, tuple[int, int]]
+    gcr: float
+    unmet: list[str]
+    rules: str = "mldt"
+    skipped: list[tuple[int, str, str]] = field(default_factory=list)
+    _state: State | None = field(default=None, repr=False, compare=False)
+
+    def final_graph(self) -> dict:
+        """The VirtualHome JSON of the state where execution stopped."""
+        return _state_graph(self._state)
+
+    def final_scene(self) -> Scene:
+        return Scene.from_graph(self.final_graph(), validate=False)
+
+
+def _state_graph(st: State) -> dict:
+    scene, nodes = st.scene, []
+    for n in scene._nodes:
+        node = _copy_node(n)
+        now = st._states[n["id"]]
+        if now is not scene._states[n["id"]] and now != scene._states[n["id"]]:
+            node["states"] = [s for s in n["states"] if s in now] + sorted(now - set(n["states"]))
+        nodes.append(node)
+    return {"nodes": nodes, "edges": [{"from_id": s, "relation_type": r, "to_id": t} for s, r, t in st.edges()]}
+
+
+def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rules: str = "mldt",
+            stop_at_goal: bool = True, max_steps: int | None = MAX_EPISODE_LENGTH) -> Execution:
+    """Run `plan` (script lines or Steps) on `scene` under `rules`; never mutates `scene`.
+
+    `steps_run` counts the plan lines run (a skipped `additional_step` line counts; a fatal line does
+    not). Without `stop_at_goal`, success means the goal holds in the final state (EAI's scoring);
+    with it, the goal holding after any step (or before the first). Lines past `max_steps` never run.
+    """
+    if rules not in RULE_SETS:
+        raise ValueError(f"unknown rule set {rules!r}; choose one of {', '.join(RULE_SETS)}")
+    mldt = rules == "mldt"
+    keys = _parse_goal(goal) if goal is not None else None
+    st = State(scene)
+    done: list[tuple] = []          # successful (function, ids), for the wrong-order replay
+    skipped: list = []
+    reached = keys is not None and stop_at_goal and _met(st, keys)
+    failed = error_type = message = None
+    steps_run = 0
+    if not reached:
+        limit = len(plan) if max_steps is None else min(len(plan), max_steps)
+        for i in range(limit):
+            fail = _run_line(st, plan[i], i, mldt, done)
+            if fail is not None:
+                etype, text = fail
+                if etype == "additional_step" and not mldt:
+                    skipped.append((i, etype, text))
+                    steps_run = i + 1
+                    continue
+                failed, error_type, message = i, etype, text
+                break
+            steps_run = i + 1
+            if keys is not None and stop_at_goal and _met(st, keys):
+                reached = True
+                break
+    status = _status(st, keys) if keys is not None else {}
+    if keys is not None and not stop_at_goal:
+        reached = goal_met(status)
+    return Execution(executable=failed is None, success=bool(reached), steps_run=steps_run,
+                     failed_step=failed, error_type=error_type, message=message, goal_status=status,
+                     gcr=goal_recall(status), unmet=[k for k, (m, n) in status.items() if m < n],
+                     rules=rules, skipped=skipped, _state=st)
+
+
+def _run_line(st: State, line, i: int, mldt: bool, done: list) -> tuple[str, str] | None:
+    """Run one plan line on `st`; return (error type, message) on failure, None on success."""
+    step = line if isinstance(line, Step) else parse_line(line)
+    if isinstance(step, ScriptError):
+        return step.error_type, f'{step.message} when executing "{str(line).strip()}"'
+    action = step.action
+    if (mldt and action not in MLDT_ACTIONS) or action in UNSUPPORTED:
+        why = f'Unknown action "{action.upper()}"' if mldt else f"Execution of {action.upper()} is not supported"
+        return "unknown_action", f'{why} when executing "{_render(step, i + 1)}"'
+    scene = st.scene
+    ids = []
+    for name, nid in step.args:
+        cls = scene._class.get(nid)
+        if cls is None:
+            return "unknown_object", f'<{name}> ({nid}) cannot be found when executing "{_render(step, i + 1)}"'
+        if cls != name and cls.lower().replace("_", "") != name.replace("_", ""):
+            return "unknown_object", (f"<{name}> ({nid}) cannot be found: node {nid} is <{cls}> "
+                                      f'when executing "{_render(step, i + 1)}"')
+        ids.append(nid)
+    fn = rules.ACTIONS[action]
+    fail = fn(st, ids, mldt)
+    if fail is None:
+        done.append((fn, ids))
+        return None
+    etype = _EAI_TYPE[fail.kind]
+    if fail.kind == "M" and fail.pre and _held_before(st.scene, done, fail.pre, mldt):
+        etype = "wrong_order"
+    return etype, f'{fail.text} when executing "{_render(step, i + 1)}"'
+
+
+def _held_before(scene: Scene, done: list, pre: tuple, mldt: bool) -> bool:
+    """Whether the precondition held in the initial state or after some successful step (replayed)."""
+    st = State(scene)
+    if all(rules.atom_holds(st, a) for a in pre):
+        return True
+    for fn, ids in done:
+        fn(st, ids, mldt)
+        if all(rules.atom_holds(st, a) for a in pre):
+            return True
+    return False
+
+
+# ---- the oracle and min-steps --------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Subtask:
+    """One MLDT subtask. kind `grab` (place = the object's location), `put` (place = target, relation
+    `in`/`on`), `switchon` (place = appliance), or `close` (place = container; only when a goal asks
+    an initially open container to be closed without putting anything in it, never in LID data)."""
+    kind: str
+    obj: int | None
+    place: int
+    relation: str | None
+    steps: tuple[str, ...]
+
+
+def subtask_text(scene: Scene, sub: Subtask) -> str:
+    """MLDT's task-level line: `grab plate(id:333) in kitchencabinet(id:131)`, `put ... on ...`,
+    `switch on stove(id:150)`, `close fridge(id:149)`."""
+    def name(i):
+        return f"{scene.class_of(i)}(id:{i})"
+    if sub.kind == "grab":
+        return f"grab {name(sub.obj)} in {name(sub.place)}"
+    if sub.kind == "put":
+        return f"put {name(sub.obj)} {sub.relation} {name(sub.place)}"
+    if sub.kind == "switchon":
+        return f"switch on {name(sub.place)}"
+    return f"close {name(sub.place)}"
+
+
+def goal_groups(goal: Mapping[str, int]) -> list[dict[str, int]]:
+    """MLDT's goal-level rule: keys with count > 0 grouped by target id, first-appearance order."""
+    groups: dict[int, dict[str, int]] = {}
+    for key, count in goal.items():
+        if count > 0:
+            groups.setdefault(parse_goal_key(key).target, {})[key] = count
+    return list(groups.values())
+
+
+def oracle(scene: Scene, goal: Mapping[str, int]) -> list[Subtask]:
+    """A shortest plan in MLDT's canonical shapes that `mldt` rules execute to success."""
+    groups = goal_groups(goal)
+    for gk, count in _parse_goal(goal):
+        if count > 0 and gk.kind not in ("on", "inside", "closed", "turnon"):
+            raise OracleError(f"the oracle plans on_, inside_, closed_ and turnon_ goals, not {gk.key!r}")
+        if count > 0 and not scene.has_node(gk.target):
+            raise OracleError(f"goal {gk.key!r} names node {gk.target}, which is not in the scene")
+    reason = None
+    orders = itertools.islice(itertools.permutations(range(len(groups))), 720)
+    attempts = [(order, False) for order in orders] + [(tuple(range(len(groups))), True)]
+    for order, defer in attempts:
+        try:
+            subtasks = _plan_groups(scene, [groups[i] for i in order], defer)
+        except _OrderError as err:
+            reason = reason or str(err)
+            continue
+        plan = [s for sub in subtasks for s in sub.steps]
+        result = execute(scene, plan, goal, rules="mldt")
+        if result.success:
+            return subtasks
+        reason = reason or f"the plan fails: {result.message or 'goal not reached'}"
+    raise OracleError(f"no plan found for goal {dict(goal)}: {reason}")
+
+
+def oracle_plan(scene: Scene, goal: Mapping[str, int]) -> list[str]:
+    return [s for sub in oracle(scene, goal) for s in sub.steps]
+
+
+def subgoal_plans_compose(scene: Scene, goal: Mapping[str, int]) -> bool:
+    """Whether the oracle plans of the subgoals, each planned alone on `scene` and concatenated in
+    group order, reach the whole goal. False only when a subgoal has to take an object out of an
+    appliance that an earlier subgoal switches on (a datagen filter for per-subgoal planners)."""
+    try:
+        plan = [line for group in goal_groups(goal) for line in oracle_plan(scene, group)]
+    except OracleError:
+        return False
+    return execute(scene, plan, goal).success
+
+
+def _plan_groups(scene: Scene, groups: list[dict[str, int]], defer_switchon: bool = False) -> list[Subtask]:
+    """Plan the groups in order on one evolving state. `defer_switchon` (the last resort, when appliances
+    that get switched on hold each other's goal objects) moves to the end of the plan every switch-on
+    whose appliance holds an object a later group will take."""
+    st = State(scene)
+    subtasks: list[Subtask] = []
+    deferred: list[int] = []
+
+    def emit(kind, obj, place, relation, steps):
+        for line in steps:
+            fail = _run_line(st, line, 0, True, [])
+            if fail is not None:
+                raise _OrderError(f"{kind} subtask step {line!r} fails: {fail[1]}")
+        subtasks.append(Subtask(kind, obj, place, relation, tuple(steps)))
+
+    for pos, group in enumerate(groups):
+        keys = _parse_goal(group)
+        for gk, count in keys:
+            if gk.kind in ("on", "inside"):
+                for obj in _choose(st, gk, count):
+                    emit("grab", obj, *_grab_shape(st, obj))
+                    emit("put", obj, gk.target, "in" if gk.kind == "inside" else "on",
+                         _put_shape(st, obj, gk.target, gk.kind))
+        for gk, count in keys:
+            target = gk.target
+            if gk.kind == "closed" and "CLOSED" not in st.states(target):
+                walk = [] if st.is_close(target) else [_line("walk", scene, target)]
+                emit("close", None, target, None, walk + [_line("close", scene, target)])
+        now = [gk.target for gk, _ in keys if gk.kind == "turnon"]
+        if defer_switchon:
+            later = {_location(st, obj) for g in groups[pos + 1:] for gk, count in _parse_goal(g)
+                     if gk.kind in ("on", "inside") for obj in _choose(st, gk, count)}
+            deferred.extend(t for t in now if t in later)
+            now = [t for t in now if t not in later]
+        _switch_on(st, now, emit)
+    _switch_on(st, deferred, emit)
+    return subtasks
+
+
+def _switch_on(st: State, targets: list[int], emit) -> None:
+    for target in targets:
+        if "ON" not in st.states(target):
+            walk = [] if st.is_close(target) else [_line("walk", st.scene, target)]
+            emit("switchon", None, target, None, walk + [_line("switchon", st.scene, target)])
+    targets.clear()
+
+
+def _choose(st: State, gk: GoalKey, count: int) -> list[int]:
+    rel = _EDGE_KINDS[gk.kind]
+    need = count - _count(st, gk, count)[0]
+    if need <= 0:
+        return []
+    free = [o for o in st.scene.ids_of_class(gk.cls)
+            if o != gk.target and not st.has_edge(o, rel, gk.target) and not st.holding(o)]
+
+    def cost(obj):
+        loc = _location(st, obj)
+        contained = not st.is_room(loc)
+        return (contained, contained and "HAS_SWITCH" in st.props(loc), obj)
+    free.sort(key=cost)
+    if len(free) < need:
+        raise OracleError(f"{gk.key} needs {need} more {gk.cls} but only {len(free)} are not already there")
+    return free[:need]
+
+
+def _grab_shape(st: State, obj: int) -> tuple[int, None, list[str]]:
+    scene, loc = st.scene, _location(st, obj)
+    if not st.is_room(loc) and "CLOSED" in st.states(loc):
+        steps = [_line("walk", scene, loc), _line("open", scene, loc), _line("grab", scene, obj),
+                 _line("close", scene, loc)]
+    else:
+        steps = [_line("walk", scene, loc), _line("grab", scene, obj)]
+    return loc, None, steps
+
+
+def _put_shape(st: State, obj: int, target: int, kind: str) -> list[str]:
+    scene = st.scene
+    walk = _line("walk", scene, target)
+    if kind == "on":
+        return [walk, _line("putback", scene, obj, target)]
+    if "CAN_OPEN" not in st.props(target):
+        raise OracleError(f"{scene.class_of(target)} ({target}) cannot be opened, so mldt rules reject putin")
+    opening = [_line("open", scene, target)] if "CLOSED" in st.states(target) else []
+    return [walk] + opening + [_line("putin", scene, obj, target), _line("close", scene, target)]
+
+
+def min_steps(graph, goal: Mapping[str, int]) -> int:
+    """The paper's complexity formula (`compute_task_complexity`) on the raw graph (or a Scene).
+
+    turn* +1; inside n: 6 per "outside" instance, 8 per further one; on: 4 and 6; closed 0. An instance
+    is "outside" when, scanning its outgoing edges last to first, the first INSIDE/ON edge is ON.
+    The key kind is found by substring ('turn', then 'inside', then 'on'), as the original does; keys
+    with count 0 add nothing.
+    """
+    if isinstance(graph, Scene):
+        graph = graph.to_graph()
+    classes: dict[str, list[int]] = {}
+    for node in graph["nodes"]:
+        classes.setdefault(node["class_name"], []).append(node["id"])
+    last_rel: dict[int, str] = {}
+    for edge in graph["edges"]:            # the last INSIDE/ON edge wins = first scanning backwards
+        if edge["relation_type"] in ("INSIDE", "ON"):
+            last_rel[edge["from_id"]] = edge["relation_type"]
+    total = 0
+    for key, count in goal.items():
+        if count <= 0:
+            continue
+        if "turn" in key:
+            total += 1
+            continue
+        if "inside" in key:
+            near, far = 6, 8
+        elif "on" in key:
+            near, far = 4, 6
+        else:
+            continue
+        cls = "_".join(key.split("_")[1:-1])
+        outside = sum(1 for i in classes.get(cls, ()) if last_rel.get(i) == "ON")
+        total += near * count if count <= outside else near * outside + far * (count - outside)
+    return total
+
+
+@dataclass(frozen=True)
+class Task:
+    """The unit every module passes around: a scene, its LID goal, and its min-steps."""
+    task_id: str
+    dataset: str
+    scene: Scene
+    goal: dict[str, int]
+    min_steps: int
+    meta: dict = field(default_factory=dict)
