@@ -1,0 +1,641 @@
+"""Runs, records, resume and metrics: the only module that loops over the tasks of a run.
+
+A run is one dataset x method x model (x adapter x demos) in its own directory:
+
+    <run>/manifest.json    every setting and checksum, written atomically before the first task
+    <run>/records.jsonl    one JSON line per finished task (sorted keys), appended, flushed and fsynced
+
+`run()` plans each task with a planner (mldt.py), executes the plan in the task's scene (sim.py) and
+appends the task's record. Killing a run at any moment and calling `run()` again continues where it
+stopped: finished task ids are skipped, a torn last line (a write cut short) is dropped with a note,
+and a run directory whose manifest disagrees with the new settings is refused, naming every setting
+that differs. Only the timings in a record (`NON_DETERMINISTIC`) vary between runs (`comparable()`).
+
+Metrics follow the paper's `interactive_evaluation.py`: SR = successes / tasks, Exe = executable /
+tasks, where an empty plan is executable (and unsuccessful) and a plan that reaches the goal early
+stops there. Pooled numbers are over all records given (all four sets: 400 tasks, multiples of 0.25).
+Beyond the paper: goal-condition recall (micro-averaged, as the Embodied Agent Interface does), the
+error breakdown, SR by min-step bins, and mean LLM calls, tokens and seconds per task.
+
+A `PromptTooLong` from the backend has no counterpart in the paper: the task is recorded as not
+executable and unsuccessful with error type `prompt_too_long` and an empty plan, and the run goes on.
+
+Commands (`register`): `mldt eval`, and reproduce.py's `mldt report` and `mldt reproduce`.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+ROOT = Path(__file__).resolve().parent
+RUNS_DIR = ROOT / "results" / "runs"
+DATASETS = ("indistribution", "novelscenes", "noveltasks", "longtasks")
+RECORD_SCHEMA = 1
+MANIFEST = "manifest.json"
+RECORDS = "records.jsonl"
+# Manifest keys that may change between a run and its resumption (dotted paths).
+VOLATILE = frozenset({"created", "git_commit", "settings.limit"})
+# Fields of a record that differ between identical runs.
+NON_DETERMINISTIC = ("seconds", "llm_seconds", "exec_seconds", "kit_seconds")
+PROMPT_TOO_LONG = "prompt_too_long"
+# Figure 7 bins over min-steps (lower bound inclusive). The paper bins action steps too; these edges
+# cover our four sets: the three LID-like sets mostly below 40, LongTasks above 60 by construction.
+MIN_STEP_BINS = (0, 10, 20, 30, 40, 60, 80, 100)
+
+
+class RunError(Exception):
+    """A run directory that cannot be used as asked; the message says what to do."""
+
+
+# ----------------------------------------------------------------------------- checksums & files
+
+def canonical_json(obj: Any) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+
+def sha256_text(text: str) -> str:
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def task_sha256(task) -> str:
+    """Checksum of everything that defines a task: id, dataset, goal, min-steps, initial graph."""
+    return sha256_text(canonical_json({
+        "task_id": task.task_id, "dataset": task.dataset, "goal": task.goal,
+        "min_steps": task.min_steps, "graph": task.scene.to_graph()}))
+
+
+def tasks_sha256(tasks: Sequence) -> str:
+    return sha256_text(canonical_json([[t.task_id, task_sha256(t)] for t in tasks]))
+
+
+def write_text_atomic(path: str | os.PathLike, text: str) -> None:
+    """Write via a temp file in the same folder and os.replace, so no partial file is ever seen."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w", encoding="utf-8") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
+    write_text_atomic(path, json.dumps(obj, sort_keys=True, indent=2, ensure_ascii=False) + "\n")
+
+
+def kit_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("mldt-kit")
+    except Exception:  # not installed: read pyproject.toml
+        for line in (ROOT / "pyproject.toml").read_text().splitlines():
+            if line.startswith("version"):
+                return line.split("=", 1)[1].strip().strip('"')
+        return "unknown"
+
+
+def git_commit() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True,
+                             text=True, timeout=10)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    if out.returncode != 0:
+        return None
+    return out.stdout.strip() or None
+
+
+# ----------------------------------------------------------------------------- manifest
+
+def backend_identity(backend) -> dict:
+    return {"kind": "none"} if backend is None else dict(backend.identity())
+
+
+def planner_identity(planner) -> dict:
+    """The planner's name plus its settings, if it exposes them (`settings()` or `.settings`)."""
+    extra = getattr(planner, "settings", None)
+    extra = extra() if callable(extra) else extra
+    return {"name": planner.name, **(dict(extra) if extra else {})}
+
+
+def build_manifest(settings: dict, planner, backend) -> dict:
+    return {"schema": RECORD_SCHEMA, "kit_version": kit_version(), "git_commit": git_commit(),
+            "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+            "settings": dict(settings), "planner": planner_identity(planner),
+            "backend": backend_identity(backend)}
+
+
+def _flatten(obj: Any, prefix: str = "") -> dict[str, Any]:
+    if isinstance(obj, dict):
+        flat: dict[str, Any] = {}
+        for key in sorted(obj):
+            flat.update(_flatten(obj[key], f"{prefix}{key}."))
+        return flat or {prefix[:-1]: {}}
+    return {prefix[:-1]: json.loads(canonical_json(obj))}
+
+
+def manifest_differences(old: dict, new: dict) -> list[str]:
+    """Every non-volatile setting that differs, as `key: old -> new` lines."""
+    a, b = _flatten(old), _flatten(new)
+    lines = []
+    for key in sorted(set(a) | set(b)):
+        if key in VOLATILE or a.get(key, "<absent>") == b.get(key, "<absent>"):
+            continue
+        lines.append(f"{key}: {a.get(key, '<absent>')!r} (in the run) -> {b.get(key, '<absent>')!r} (now)")
+    return lines
+
+
+def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
+    """Create the run directory with `manifest`, or check an existing one agrees with it."""
+    run_dir = Path(run_dir)
+    path = run_dir / MANIFEST
+    if path.exists():
+        try:
+            old = json.loads(path.read_text(encoding="utf-8"))
+        except json.JSONDecodeError as err:
+            raise RunError(f"{path} is not valid JSON ({err}); move the run directory away or "
+                           f"choose another --run") from None
+        diff = manifest_differences(old, manifest)
+        if diff:
+            raise RunError(f"run directory {run_dir} was made with different settings:\n  "
+                           + "\n  ".join(diff)
+                           + "\nresume it with its own settings, or choose another --run directory")
+        return old
+    if (run_dir / RECORDS).exists():
+        raise RunError(f"{run_dir} has {RECORDS} but no {MANIFEST}; its settings are unknown, so it "
+                       f"cannot be resumed: move it away or choose another --run directory")
+    write_json_atomic(path, manifest)
+    return manifest
+
+
+# ----------------------------------------------------------------------------- records
+
+def read_records(path: str | os.PathLike, repair: bool = False) -> list[dict]:
+    """The records of a records.jsonl. A torn last line (no newline, or not JSON) is dropped with a
+    note on stderr, and with `repair` the file is rewritten without it; a bad line elsewhere is an error."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    complete, tail = lines[:-1], lines[-1]
+    records, good_bytes = [], 0
+    for number, line in enumerate(complete, 1):
+        try:
+            records.append(json.loads(line))
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            if number == len(complete) and not tail:
+                tail = line          # the last line is the torn one
+                break
+            raise RunError(f"{path} line {number} is not a JSON record; the file was edited or "
+                           f"damaged: fix or remove that line, then resume") from None
+        good_bytes += len(line) + 1
+    if tail.strip():
+        print(f"note: {path} ended with a torn line ({len(tail)} bytes, a write cut short); "
+              f"dropping it, that task will be run again", file=sys.stderr)
+        if repair:
+            write_text_atomic(path, data[:good_bytes].decode("utf-8"))
+    return records
+
+
+def append_record(path: Path, record: dict) -> None:
+    with open(path, "a", encoding="utf-8") as handle:
+        handle.write(canonical_json(record) + "\n")
+        handle.flush()
+        os.fsync(handle.fileno())
+
+
+def comparable(record: dict) -> dict:
+    """A record without its non-deterministic fields, for byte comparisons between runs."""
+    return {k: v for k, v in record.items() if k not in NON_DETERMINISTIC}
+
+
+class _Meter:
+    """Wraps a backend to count the calls and tokens made for one task, even if planning fails."""
+
+    def __init__(self, backend):
+        self._backend, self.calls, self.tokens_in, self.tokens_out, self.seconds = backend, 0, 0, 0, 0.0
+        self.wall = 0.0              # time inside the backend, as measured here (replays are fast)
+
+    def complete(self, *args, **kwargs):
+        started = time.perf_counter()
+        try:
+            completion = self._backend.complete(*args, **kwargs)
+        finally:
+            self.wall += time.perf_counter() - started
+        self.calls += 1
+        self.tokens_in += completion.tokens_in
+        self.tokens_out += completion.tokens_out
+        self.seconds += completion.seconds
+        return completion
+
+    def __getattr__(self, name):
+        return getattr(self._backend, name)
+
+
+def _output_entry(output: dict) -> dict:
+    entry = {k: output.get(k) for k in ("level", "key", "text", "tokens_in", "tokens_out", "finish_reason")}
+    entry["prompt_sha256"] = sha256_text(output.get("prompt") or "")
+    return entry
+
+
+def run_task(task, planner, backend, rules: str = "mldt") -> dict:
+    """Plan, execute and score one task; the record (without run-level fields)."""
+    import sim
+    from llm import PromptTooLong
+    started = time.perf_counter()
+    meter = _Meter(backend) if backend is not None else None
+    record: dict[str, Any] = {"dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
+                              "task_sha256": task_sha256(task), "rules": rules}
+    try:
+        result = planner.plan(task, meter)
+    except PromptTooLong as err:
+        execution = sim.execute(task.scene, [], task.goal, rules=rules)
+        record.update(plan=[], outputs=[], dropped=[], calls=meter.calls if meter else 0,
+                      tokens_in=meter.tokens_in if meter else 0, tokens_out=meter.tokens_out if meter else 0,
+                      llm_seconds=meter.seconds if meter else 0.0, executable=False, success=False,
+                      steps_run=0, failed_step=None, error_type=PROMPT_TOO_LONG, message=str(err), skipped=[],
+                      gcr=execution.gcr, unmet=list(execution.unmet),
+                      goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
+                      exec_seconds=0.0)
+        record["seconds"] = time.perf_counter() - started
+        record["kit_seconds"] = record["seconds"] - (meter.wall if meter else 0.0)
+        return record
+    exec_started = time.perf_counter()
+    execution = sim.execute(task.scene, list(result.plan), task.goal, rules=rules)
+    record.update(
+        plan=list(result.plan), outputs=[_output_entry(o) for o in result.outputs],
+        dropped=list(result.dropped), calls=result.calls, tokens_in=result.tokens_in,
+        tokens_out=result.tokens_out, llm_seconds=result.seconds,
+        executable=bool(execution.executable), success=bool(execution.success),
+        steps_run=execution.steps_run, failed_step=execution.failed_step,
+        error_type=execution.error_type, message=execution.message, gcr=execution.gcr,
+        unmet=list(execution.unmet), skipped=[list(s) for s in getattr(execution, "skipped", [])],
+        goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
+        exec_seconds=time.perf_counter() - exec_started)
+    record["seconds"] = time.perf_counter() - started
+    record["kit_seconds"] = record["seconds"] - (meter.wall if meter else 0.0)
+    return record
+
+
+def run_fields(manifest: dict) -> dict:
+    """The run-level fields every record of a run carries (method, model, adapter, backend)."""
+    backend = manifest["backend"]
+    return {"method": manifest["planner"]["name"], "demos": manifest["settings"].get("demos", 0),
+            "model": backend.get("model"), "model_sha256": backend.get("model_sha256"),
+            "adapter": backend.get("adapter"), "adapter_sha256": backend.get("adapter_sha256"),
+            "backend": backend.get("kind"), "backend_sha256": sha256_text(canonical_json(backend)),
+            "schema": RECORD_SCHEMA}
+
+
+def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings: dict, *,
+        order: Callable[[Any], Any] | None = None, progress: bool = True,
+        label: str | None = None) -> list[dict]:
+    """Evaluate `tasks` into `run_dir`, resuming what is there; the records of `tasks`, in task order.
+
+    `settings` holds every setting that defines the run (dataset, method, demos, rules, ...; `limit`
+    may change on resumption). `order` sorts the tasks still to do (e.g. by first prompt, so that
+    consecutive prompts share a prefix in the model's KV cache); records are keyed by task id, so
+    the order never changes a number."""
+    run_dir = Path(run_dir)
+    manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
+    with _exclusive(run_dir):
+        return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label)
+
+
+class _exclusive:
+    """Holds an exclusive lock on a run directory, so two processes never append to one run."""
+
+    def __init__(self, run_dir: Path):
+        self.path, self.handle = run_dir / ".lock", None
+
+    def __enter__(self):
+        self.handle = open(self.path, "a")
+        try:
+            import fcntl
+        except ImportError:                     # Windows: a single process per run is assumed
+            return self
+        try:
+            fcntl.flock(self.handle.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self.handle.close()
+            raise RunError(f"{self.path.parent} is in use by another running evaluation; wait for it "
+                           f"to finish or stop it, then start again (it resumes)") from None
+        return self
+
+    def __exit__(self, *exc):
+        self.handle.close()                     # closing releases the lock
+
+
+def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest: dict, order, progress,
+                label) -> list[dict]:
+    records_path = run_dir / RECORDS
+    done = {}
+    for record in read_records(records_path, repair=True):
+        if record["task_id"] in done:
+            raise RunError(f"{records_path} has task {record['task_id']} twice; remove one line, then resume")
+        done[record["task_id"]] = record
+    by_id = {t.task_id: t for t in tasks}
+    for task_id, record in done.items():
+        if task_id in by_id and record.get("task_sha256") != task_sha256(by_id[task_id]):
+            raise RunError(f"task {task_id} in {records_path} was made from different task data; the "
+                           f"dataset changed since: start a new --run directory")
+    todo = [t for t in tasks if t.task_id not in done]
+    if order is not None:
+        todo.sort(key=order)
+    fields, rules = run_fields(manifest), settings.get("rules", "mldt")
+    meter = Progress(len(tasks), [done[t.task_id] for t in tasks if t.task_id in done],
+                     label or f"{settings.get('dataset', '')}/{planner.name}", enabled=progress)
+    for task in todo:
+        record = {**run_task(task, planner, backend, rules), **fields}
+        append_record(records_path, record)
+        done[task.task_id] = record
+        meter.update(record)
+    meter.finish()
+    return [done[t.task_id] for t in tasks]
+
+
+def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
+    run_dir = Path(run_dir)
+    path = run_dir / MANIFEST
+    if not path.exists():
+        raise RunError(f"{run_dir} has no {MANIFEST}: not a run directory")
+    return json.loads(path.read_text(encoding="utf-8")), read_records(run_dir / RECORDS)
+
+
+def find_runs(root: str | os.PathLike = RUNS_DIR) -> list[Path]:
+    """Every run directory under `root` (those holding a manifest), sorted."""
+    root = Path(root)
+    return sorted(p.parent for p in root.rglob(MANIFEST)) if root.exists() else []
+
+
+class Progress:
+    """One progress line on stderr: tasks done, SR so far, seconds per task, ETA."""
+
+    def __init__(self, total: int, previous: Iterable[dict], label: str, enabled: bool = True,
+                 stream=None):
+        previous = list(previous)
+        self.total, self.label, self.enabled = total, label, enabled
+        self.stream = stream or sys.stderr
+        self.done, self.successes = len(previous), sum(bool(r["success"]) for r in previous)
+        self.started, self.new, self.last_print, self.shown = time.monotonic(), 0, 0.0, -1
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        if self.enabled and self.done:
+            print(f"{label}: resuming, {self.done}/{total} tasks already done", file=self.stream)
+
+    def line(self) -> str:
+        elapsed = time.monotonic() - self.started
+        per_task = elapsed / self.new if self.new else 0.0
+        eta = per_task * (self.total - self.done)
+        sr = 100.0 * self.successes / self.done if self.done else 0.0
+        return (f"{self.label}: {self.done}/{self.total} tasks, SR {sr:.1f} %, "
+                f"{per_task:.2f} s/task, ETA {format_duration(eta)}")
+
+    def update(self, record: dict) -> None:
+        self.done, self.new = self.done + 1, self.new + 1
+        self.successes += bool(record["success"])
+        now = time.monotonic()
+        if not self.enabled or (not self.tty and now - self.last_print < 10 and self.done < self.total):
+            return
+        self.last_print, self.shown = now, self.done
+        print(("\r" if self.tty else "") + self.line(), end="" if self.tty else "\n",
+              file=self.stream, flush=True)
+
+    def finish(self) -> None:
+        if self.enabled and self.new and (self.tty or self.shown != self.done):
+            print(("\r" if self.tty else "") + self.line(), file=self.stream, flush=True)
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    hours, rest = divmod(seconds, 3600)
+    return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
+
+
+# ----------------------------------------------------------------------------- metrics
+
+def percent(part: int, whole: int) -> float:
+    return 100.0 * part / whole if whole else float("nan")
+
+
+def metrics(records: Sequence[dict]) -> dict:
+    """SR and Exe (percent, the paper's definitions), goal-condition recall (micro and per-task mean),
+    the error breakdown (tasks per error type) and means of calls, tokens and seconds per task."""
+    n = len(records)
+    met = sum(min(m, r) for rec in records for m, r in rec["goal_status"].values())
+    required = sum(r for rec in records for _, r in rec["goal_status"].values())
+    errors: dict[str, int] = {}
+    for rec in records:
+        if not rec["executable"]:
+            errors[rec["error_type"] or "unknown"] = errors.get(rec["error_type"] or "unknown", 0) + 1
+    mean = (lambda key: sum(float(rec.get(key) or 0) for rec in records) / n) if n else (lambda key: float("nan"))
+    return {"n": n, "success": sum(bool(r["success"]) for r in records),
+            "executable": sum(bool(r["executable"]) for r in records),
+            "sr": percent(sum(bool(r["success"]) for r in records), n),
+            "exe": percent(sum(bool(r["executable"]) for r in records), n),
+            "gcr": percent(met, required) if required else float("nan"),
+            "gcr_mean": 100.0 * mean("gcr") if n else float("nan"),
+            "errors": dict(sorted(errors.items())),
+            "calls": mean("calls"), "tokens_in": mean("tokens_in"), "tokens_out": mean("tokens_out"),
+            "seconds": mean("seconds"), "llm_seconds": mean("llm_seconds"),
+            "kit_seconds": mean("kit_seconds")}
+
+
+def bin_label(low: int, high: int | None) -> str:
+    return f"{low}+" if high is None else f"{low}-{high - 1}"
+
+
+def sr_by_min_steps(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[dict]:
+    """SR per min-step bin (`edges` are inclusive lower bounds); empty bins are left out."""
+    rows = []
+    for i, low in enumerate(edges):
+        high = edges[i + 1] if i + 1 < len(edges) else None
+        inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
+        if inside:
+            rows.append({"bin": bin_label(low, high), "low": low, "n": len(inside),
+                         "sr": percent(sum(bool(r["success"]) for r in inside), len(inside))})
+    return rows
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+# ----------------------------------------------------------------------------- task order
+
+class _FirstPrompt(Exception):
+    def __init__(self, prompt: str):
+        super().__init__("first prompt captured")
+        self.prompt = prompt
+
+
+class _CapturingBackend:
+    """Stops a planner at its first model call and hands back the prompt (for ordering tasks)."""
+
+    def __init__(self, backend):
+        self._backend = backend
+
+    def complete(self, prompt: str, *args, **kwargs):
+        raise _FirstPrompt(prompt)
+
+    def __getattr__(self, name):
+        return getattr(self._backend, name)
+
+
+def first_prompt(task, planner, backend) -> str:
+    """The first prompt `planner` would send for `task` ('' if it makes no call); no model runs."""
+    if backend is None:
+        return ""
+    try:
+        planner.plan(task, _CapturingBackend(backend))
+    except _FirstPrompt as captured:
+        return captured.prompt
+    return ""
+
+
+def prompt_order(tasks: Sequence, planner, backend) -> Callable[[Any], Any]:
+    """A sort key putting tasks whose first prompts share the longest prefixes next to each other
+    (lexicographic order), so the model's KV cache reuses the shared demos; ties by task id."""
+    prompts = {t.task_id: first_prompt(t, planner, backend) for t in tasks}
+    return lambda task: (prompts.get(task.task_id, ""), task.task_id)
+
+
+# ----------------------------------------------------------------------------- opening the parts
+
+METHOD_NAMES = ("embodied", "react", "mldt", "mldt-goal", "mldt-task", "oracle")
+DEFAULT_MODEL = "smollm2-135m"
+
+
+def run_name(method: str, model: str | None, adapter: str | None, demos: int, grammar: bool,
+             rules: str, replay: bool = False) -> str:
+    """The default run directory name: results/runs/<name>/<dataset>."""
+    if method == "oracle":
+        parts = ["oracle"]
+    else:
+        stem = Path(model or DEFAULT_MODEL).name
+        parts = [method, stem[:-5] if stem.endswith(".gguf") else stem]
+        if adapter:
+            parts.append(Path(adapter).stem)
+        parts.append(f"n{demos}")
+        if grammar:
+            parts.append("grammar")
+        if replay:
+            parts.append("replay")
+    if rules != "mldt":
+        parts.append(rules)
+    return "-".join(parts)
+
+
+def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None):
+    """The backend for a method: None for the oracle, a transcript replay, or a live model."""
+    if method == "oracle":
+        return None
+    import llm
+    if replay:
+        return llm.open_backend(f"replay:{replay}")
+    settings = {"adapter": adapter} if adapter else {}
+    return llm.open_backend(model or DEFAULT_MODEL, **settings)
+
+
+def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,
+                  all_tasks: Sequence, model: str | None, adapter: str | None) -> dict:
+    """The settings a run's manifest holds (the backend adds its own identity: model, sha256...)."""
+    return {"dataset": dataset, "split": "test", "tasks": len(all_tasks), "method": method, "demos": demos,
+            "grammar": bool(grammar), "rules": rules, "limit": limit,
+            "model": None if method == "oracle" else Path(model or DEFAULT_MODEL).name,
+            "adapter": Path(adapter).name if adapter else None,
+            "dataset_sha256": tasks_sha256(all_tasks)}
+
+
+def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos: int = 0,
+                     grammar: bool = False, rules: str = "mldt", limit: int | None = None,
+                     model: str | None = None, adapter: str | None = None, order: bool = True,
+                     progress: bool = True, load: Callable[[str], Sequence] | None = None) -> list[dict]:
+    """Load a test set (`load(dataset)`, default datagen's test split), make the planner and run it
+    (resumable) into `run_dir`."""
+    import mldt
+    if load is None:
+        import datagen
+        load = datagen.load_tasks
+    all_tasks = list(load(dataset))
+    tasks = all_tasks[:limit]
+    planner = mldt.make_planner(method, demos=demos, grammar=grammar)
+    settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter)
+    key = prompt_order(tasks, planner, backend) if order and backend is not None else None
+    return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
+               label=f"{dataset}/{method}")
+
+
+def summary_line(label: str, records: Sequence[dict]) -> str:
+    m = metrics(records)
+    return (f"{label}: SR {fmt(m['sr'])} %, Exe {fmt(m['exe'])} %, GCR {fmt(m['gcr'])} % "
+            f"over {m['n']} tasks; {fmt(m['calls'])} calls, {fmt(m['seconds'], 2)} s per task")
+
+
+# ----------------------------------------------------------------------------- commands
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("eval", help="evaluate a method on test sets (resumable runs)",
+                              description="Plan every task of a test set, execute the plans, and write "
+                              "one record per task to <run>/records.jsonl (resumable).")
+    p.add_argument("--dataset", required=True, choices=DATASETS + ("all",))
+    p.add_argument("--method", required=True, choices=METHOD_NAMES)
+    p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .gguf path (default %(default)s)")
+    p.add_argument("--adapter", help="LoRA adapter (.gguf)")
+    p.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (N)")
+    p.add_argument("--limit", type=int, help="only the first K tasks (by task id); may grow on resume")
+    p.add_argument("--grammar", action="store_true", help="grammar-constrained decoding")
+    p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules")
+    p.add_argument("--run", dest="run_dir", type=Path,
+                   help="run directory (with --dataset all: one subfolder per set)")
+    p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
+    p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
+    p.set_defaults(run=cmd_eval)
+    import reproduce
+    reproduce.register_report(subparsers)
+    reproduce.register(subparsers)
+
+
+def cmd_eval(args) -> int:
+    if args.demos < 0 or (args.limit is not None and args.limit < 1):
+        print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
+        return 2
+    datasets = DATASETS if args.dataset == "all" else (args.dataset,)
+    name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
+                    replay=bool(args.replay))
+    try:
+        backend = open_model(args.method, args.model, args.adapter, args.replay)
+        everything = []
+        for dataset in datasets:
+            if args.run_dir is None:
+                run_dir = RUNS_DIR / name / dataset
+            else:
+                run_dir = args.run_dir / dataset if args.dataset == "all" else args.run_dir
+            records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
+                                       grammar=args.grammar, rules=args.rules, limit=args.limit,
+                                       model=args.model, adapter=args.adapter, order=not args.no_order)
+            everything += records
+            print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
+        if len(datasets) > 1:
+            print(summary_line(f"pooled/{args.method}", everything))
+    except RunError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,318 @@
+"""The kit's main job: `mldt reproduce` (what `make reproduce` runs) and `mldt report`.
+
+1. **Rebuild** (no model): every shipped run, `data/transcripts/<run>/<dataset>.manifest.json`, is
+   replayed from its transcript (`data/transcripts/<model>.jsonl.gz`, named in the manifest's
+   `transcript`) through the same planner and executor into `results/runs/reproduce/<run>/<dataset>/`;
+   the oracle rows are recomputed; the report is written to `results/report/`.
+2. **Spot check**: a few tasks per test set for MLDT and Embodied with the real default model. The
+   planner is fed the transcript's completions (so it follows the shipped run exactly), and every live
+   completion is compared byte for byte with the transcript's; the match rate is printed and reported.
+3. **Live** (`--live`, `make reproduce LIVE=1`): the whole shipped run again with the live model, one
+   resumable run directory per dataset x method under `results/runs/live/`; `--ship` copies the
+   finished runs' manifests and the transcript into `data/transcripts/`.
+
+The live plan (LIVE_PLAN) is the shipped run: the oracle, MLDT, Embodied and ReAct with N=3 retrieved
+demos (the paper's MLDT-ft and Table-3 settings, here for a small local model), then the two MLDT
+ablations. What keeps it fast without changing an output (decoding is greedy, so a prompt has one
+answer): all runs of a model share one transcript store, and a call already in it (the same request
+made by another task, set or method: MLDT and MLDT-goal share most action-level calls) is answered
+from it instead of recomputed; within a run the tasks are ordered by their first prompt
+(evaluate.prompt_order), so consecutive prompts share their demos in the model's KV cache; the
+planners stop generation at the paper's cut markers; a resumed run replays the calls a killed task
+had already made.
+"""
+from __future__ import annotations
+
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import evaluate
+from evaluate import DATASETS, RUNS_DIR, RunError
+from report import html_page  # noqa: F401  (grade.py's pages share the report's style)
+
+TRANSCRIPTS_DIR = evaluate.ROOT / "data" / "transcripts"
+REPRODUCE_DIR = RUNS_DIR / "reproduce"
+LIVE_DIR = RUNS_DIR / "live"
+LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
+SPOT_METHODS = (("mldt", 3), ("embodied", 3))
+SPOT_CALLS = 2          # live calls per spot-checked task: keeps `make reproduce` to minutes on 2 cores
+
+
+# ----------------------------------------------------------------------------- backends
+
+def transcript_name(model: str, adapter: str | None = None) -> str:
+    """The one transcript store of a model (and adapter): every method, set and demo count."""
+    stem = Path(model).name
+    stem = stem[:-5] if stem.endswith(".gguf") else stem
+    return stem + (f"+{Path(adapter).stem}" if adapter else "") + ".jsonl.gz"
+
+
+def recording_backend(backend, path: Path):
+    """A live backend that records every completion in the transcript at `path` and answers from it
+    the requests already there (same identity, prompt and parameters), so nothing is computed twice."""
+    import llm
+    path.parent.mkdir(parents=True, exist_ok=True)
+    store = llm.TranscriptStore(path, fsync=True)   # on disk before the task's record references it
+    return llm.ReplayBackend(store, fallback=llm.RecordingBackend(backend, store))
+
+
+def replay_backend(path: Path, identity: dict | None = None):
+    """Completions from the transcript at `path`, for the backend `identity` (the run manifest's)."""
+    import llm
+    store = _stores.get(path) or _stores.setdefault(path, llm.TranscriptStore(path))
+    return llm.ReplayBackend(store, identity=identity)
+
+
+_stores: dict = {}
+
+
+class SpotCheck:
+    """Answers from the transcript (so the planner follows the shipped run) and compares each live
+    completion with it, for at most `budget` calls per task (`next_task()`); `compared`, `matched`
+    and the first few `mismatches` are kept."""
+
+    def __init__(self, live, replay, budget: int | None = None):
+        self.live, self.replay, self.budget = live, replay, budget
+        self.compared = self.matched = self.in_task = 0
+        self.mismatches: list[dict] = []
+
+    def next_task(self) -> None:
+        self.in_task = 0
+
+    def identity(self) -> dict:
+        return self.replay.identity()
+
+    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+        shipped = self.replay.complete(prompt, max_tokens, stop=stop, grammar=grammar)
+        if self.budget is not None and self.in_task >= self.budget:
+            return shipped                  # enough live calls for this task: follow the transcript
+        live = self.live.complete(prompt, max_tokens, stop=stop, grammar=grammar)
+        self.compared, self.in_task = self.compared + 1, self.in_task + 1
+        if live.text == shipped.text:
+            self.matched += 1
+        elif len(self.mismatches) < 5:
+            self.mismatches.append({"prompt_sha256": evaluate.sha256_text(prompt),
+                                    "shipped": shipped.text[:200], "live": live.text[:200]})
+        return shipped
+
+    def __getattr__(self, name):
+        return getattr(self.replay, name)
+
+
+# ----------------------------------------------------------------------------- shipped transcripts
+
+def shipped_runs(root: Path = TRANSCRIPTS_DIR) -> list[tuple[str, str, dict, Path]]:
+    """(run name, dataset, manifest, transcript path) for every shipped run, sorted."""
+    found = []
+    for manifest_path in sorted(root.glob("*/*.manifest.json")) if root.exists() else []:
+        dataset = manifest_path.name[: -len(".manifest.json")]
+        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        transcript = root / manifest.get("transcript", "")
+        if not manifest.get("transcript") or not transcript.is_file():
+            raise RunError(f"{manifest_path} names the transcript {manifest.get('transcript')!r}, which is "
+                           f"not in {root}; ship again (`mldt reproduce --live --ship`) or restore it")
+        found.append((manifest_path.parent.name, dataset, manifest, transcript))
+    return found
+
+
+def replay_shipped(out_root: Path = REPRODUCE_DIR, transcripts: Path = TRANSCRIPTS_DIR,
+                   progress: bool = True, load=None) -> list[Path]:
+    """Replay every shipped run into a run directory under `out_root`; the run directories."""
+    dirs = []
+    for name, dataset, manifest, transcript in shipped_runs(transcripts):
+        settings = manifest["settings"]
+        run_dir = out_root / name / dataset
+        evaluate.evaluate_dataset(
+            dataset, settings["method"], replay_backend(transcript, manifest["backend"]), run_dir,
+            demos=settings.get("demos", 0), grammar=settings.get("grammar", False),
+            rules=settings.get("rules", "mldt"), limit=settings.get("limit"),
+            model=settings.get("model"), adapter=settings.get("adapter"), order=False, progress=progress,
+            load=load)
+        dirs.append(run_dir)
+    return dirs
+
+
+def oracle_runs(out_root: Path, progress: bool = True, load=None) -> list[Path]:
+    dirs = []
+    for dataset in DATASETS:
+        run_dir = out_root / "oracle" / dataset
+        evaluate.evaluate_dataset(dataset, "oracle", None, run_dir, progress=progress, load=load)
+        dirs.append(run_dir)
+    return dirs
+
+
+def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, live=None,
+               transcripts: Path = TRANSCRIPTS_DIR, methods=SPOT_METHODS, progress: bool = True,
+               load=None, calls_per_task: int | None = SPOT_CALLS) -> dict:
+    """Rerun the first few tasks of each shipped MLDT and Embodied run of `model` live (`live`, or
+    the model opened once), the first `calls_per_task` model calls of each task, and compare every
+    live completion byte for byte with the transcript's."""
+    import mldt
+    if load is None:
+        import datagen
+        load = datagen.load_tasks
+    shipped = {(name, dataset): (manifest, path) for name, dataset, manifest, path in shipped_runs(transcripts)}
+    totals = {"compared": 0, "matched": 0, "tasks": 0, "mismatches": [], "runs": []}
+    for method, demos in methods:
+        name = evaluate.run_name(method, model, None, demos, False, "mldt")
+        for dataset in DATASETS:
+            if (name, dataset) not in shipped:
+                continue
+            manifest, transcript = shipped[(name, dataset)]
+            if live is None:
+                live = evaluate.open_model(method, model)
+            checker = SpotCheck(live, replay_backend(transcript, manifest["backend"]), calls_per_task)
+            planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False))
+            for task in list(load(dataset))[:tasks_per_dataset]:
+                checker.next_task()
+                planner.plan(task, checker)
+                totals["tasks"] += 1
+            totals["compared"] += checker.compared
+            totals["matched"] += checker.matched
+            totals["mismatches"] += checker.mismatches[: max(0, 5 - len(totals["mismatches"]))]
+            totals["runs"].append(f"{name}/{dataset}")
+            if progress:
+                print(f"spot check {name}/{dataset}: {checker.matched}/{checker.compared} completions match",
+                      file=sys.stderr)
+    return totals
+
+
+# ----------------------------------------------------------------------------- live run
+
+def live_run(plan: Sequence[tuple[str, int]] = LIVE_PLAN, model: str = evaluate.DEFAULT_MODEL,
+             out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
+             backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR) -> list[Path]:
+    """Run the live plan (resumable) with `backend` (default: `model`, opened once), recording every
+    completion in the model's one transcript store in `transcripts` (the shipped folder itself: the
+    store is committed as it grows, so a run resumed on a fresh clone answers every call made before
+    from it and goes on live where it stopped)."""
+    dirs, live = [], None
+    for method, demos in plan:
+        name = evaluate.run_name(method, model, None, demos, False, "mldt")
+        if method != "oracle" and live is None:
+            backend = backend or evaluate.open_model(method, model)
+            live = recording_backend(backend, transcripts / transcript_name(model))
+        for dataset in DATASETS:
+            run_dir = out_root / name / dataset
+            evaluate.evaluate_dataset(dataset, method, None if method == "oracle" else live, run_dir,
+                                      demos=demos, limit=limit, model=model, progress=progress, load=load)
+            dirs.append(run_dir)
+    return dirs
+
+
+def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[Path]:
+    """Write the finished live runs' manifests into data/transcripts/, each naming its transcript
+    store. The live run records its store there already (`live_run`); a store found only under
+    `live_root` (an older run layout) is copied in."""
+    shipped, stores = [], set()
+    for run_dir in evaluate.find_runs(live_root):
+        manifest, records = evaluate.load_run(run_dir)
+        settings = manifest["settings"]
+        if manifest["backend"].get("kind") == "none" or not records or \
+                len(records) < min(settings.get("limit") or settings["tasks"], settings["tasks"]):
+            continue                    # the oracle needs no transcript; unfinished runs wait
+        store = transcript_name(settings["model"], settings.get("adapter"))
+        if not (out_root / store).is_file() and not (live_root / store).is_file():
+            continue
+        stores.add(store)
+        target = out_root / run_dir.parent.name / f"{settings['dataset']}.manifest.json"
+        evaluate.write_json_atomic(target, {**manifest, "transcript": store})
+        shipped.append(target)
+    for store in sorted(stores):
+        if not (out_root / store).is_file():
+            tmp = out_root / f".{store}.tmp"
+            shutil.copyfile(live_root / store, tmp)
+            tmp.replace(out_root / store)
+    return shipped
+
+
+# ----------------------------------------------------------------------------- commands
+
+def tasks_for_table1() -> dict:
+    import datagen
+    return {d: datagen.load_tasks(d, "test") for d in DATASETS}
+
+
+def register_report(subparsers) -> None:
+    """`mldt report` (registered by evaluate.register)."""
+    p = subparsers.add_parser("report", help="tables, SVG figures and report.html from run directories")
+    p.add_argument("--runs", type=Path, nargs="+", default=[RUNS_DIR],
+                   help="run directories or folders holding them (default results/runs)")
+    p.add_argument("--out", type=Path, default=None, help="output folder (default results/report)")
+    p.set_defaults(run=cmd_report)
+
+
+def register(subparsers) -> None:
+    """`mldt reproduce`."""
+    p = subparsers.add_parser("reproduce", help="rebuild the paper's tables from the shipped transcripts "
+                              "and spot-check them live (the main job)")
+    p.add_argument("--live", action="store_true", help="rerun everything live (hours; resumable)")
+    p.add_argument("--spot", type=int, default=2, help="tasks per test set in the live spot check (0: none)")
+    p.add_argument("--spot-calls", type=int, default=SPOT_CALLS,
+                   help="live model calls compared per spot-checked task (default %(default)s)")
+    p.add_argument("--limit", type=int, help="with --live: only the first K tasks per set")
+    p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts")
+    p.add_argument("--out", type=Path, default=None, help="report folder (default results/report)")
+    p.set_defaults(run=cmd_reproduce)
+
+
+def cmd_report(args) -> int:
+    import report
+    dirs = sorted({d for root in args.runs for d in ([root] if (root / evaluate.MANIFEST).exists()
+                                                     else evaluate.find_runs(root))})
+    if not dirs:
+        print(f"error: no run directories under {', '.join(map(str, args.runs))}; run `mldt eval` "
+              f"or `mldt reproduce` first", file=sys.stderr)
+        return 2
+    path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1())
+    print(f"report: {path}")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    import llm
+    import report
+    started = time.monotonic()
+    try:
+        if args.ship and not args.live:
+            print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
+            return 0
+        if args.live:
+            dirs, check = live_run(limit=args.limit), None
+            if args.ship:
+                print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
+        else:
+            shutil.rmtree(REPRODUCE_DIR, ignore_errors=True)
+            dirs = oracle_runs(REPRODUCE_DIR) + replay_shipped(REPRODUCE_DIR)
+            check = spot_check(args.spot, calls_per_task=args.spot_calls) if args.spot > 0 else None
+    except (RunError, llm.LLMError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1(), spot_check=check)
+    try:
+        shown = path.relative_to(evaluate.ROOT)
+    except ValueError:
+        shown = path
+    print(f"report: {shown}  ({time.monotonic() - started:.0f} s)")
+    if check is not None:
+        print("spot check: " + (report.spot_check_line(check) if check["compared"] else
+                                "no shipped transcripts of the default model to compare with"))
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python reproduce.py [--live] [--ship] ...`: the same as `mldt reproduce`."""
+    import argparse
+    parser = argparse.ArgumentParser(prog="reproduce.py")
+    sub = parser.add_subparsers(dest="command")
+    register(sub)
+    args = parser.parse_args(["reproduce", *(sys.argv[1:] if argv is None else argv)])
+    return args.run(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,263 @@
+"""evaluate.py: records, manifest, resume after a kill, refusal on changed settings, metrics."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import pytest
+
+import evaluate
+import llm
+import mldt
+import sim
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def node(node_id, cls, category, properties=(), states=()):
+    return {"id": node_id, "class_name": cls, "category": category, "properties": list(properties),
+            "states": list(states)}
+
+
+def tiny_task(index: int, dataset: str = "indistribution") -> sim.Task:
+    """A kitchen with a table and a closed fridge and index + 1 milks: even tasks put the milks from
+    the fridge on the table, odd tasks put them from the table into the fridge and close it."""
+    milks = list(range(300, 301 + index))
+    nodes = [node(1, "character", "Characters"), node(10, "kitchen", "Rooms"),
+             node(123, "kitchentable", "Furniture", ["SURFACES"]),
+             node(149, "fridge", "Appliances", ["CAN_OPEN", "CONTAINERS", "HAS_SWITCH"], ["CLOSED", "OFF"])]
+    nodes += [node(m, "milk", "Food", ["GRABBABLE", "DRINKABLE", "POURABLE", "MOVABLE"]) for m in milks]
+    edges = [{"from_id": i, "relation_type": "INSIDE", "to_id": 10} for i in (1, 123, 149)]
+    for m in milks:
+        if index % 2:
+            edges += [{"from_id": m, "relation_type": "INSIDE", "to_id": 10},
+                      {"from_id": m, "relation_type": "ON", "to_id": 123}]
+        else:
+            edges.append({"from_id": m, "relation_type": "INSIDE", "to_id": 149})
+    graph = {"nodes": nodes, "edges": edges}
+    goal = {"on_milk_123": index + 1} if index % 2 == 0 else {"inside_milk_149": index + 1, "closed_149": 1}
+    return sim.Task(task_id=f"t{index:03d}", dataset=dataset, scene=sim.Scene.from_graph(graph), goal=goal,
+                    min_steps=sim.min_steps(graph, goal), meta={})
+
+
+TASKS = [tiny_task(i) for i in range(6)]
+SETTINGS = {"dataset": "indistribution", "method": "embodied", "demos": 0, "rules": "mldt", "limit": None}
+
+
+def reference_backend(tasks, method="embodied", broken=()):
+    """A scripted backend that gives the perfect answer to every call, except for tasks in `broken`."""
+    answers = {}
+    for task in tasks:
+        for _, prompt, answer in mldt.reference_outputs(task, method):
+            answers[prompt] = "" if task.task_id in broken else answer
+    return llm.ScriptedBackend(answers)
+
+
+def test_records_are_sorted_json_lines_with_every_field(tmp_path):
+    records = evaluate.run(TASKS, mldt.make_planner("embodied"), reference_backend(TASKS, broken={"t001"}),
+                           tmp_path, SETTINGS, progress=False)
+    lines = (tmp_path / "records.jsonl").read_text().splitlines()
+    assert len(lines) == len(TASKS) == len(records)
+    for line, task in zip(lines, TASKS):
+        record = json.loads(line)
+        assert line == json.dumps(record, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+        assert record["task_id"] == task.task_id and record["dataset"] == "indistribution"
+        for field in ("plan", "outputs", "executable", "success", "failed_step", "error_type", "message",
+                      "gcr", "unmet", "dropped", "calls", "tokens_in", "tokens_out", "seconds",
+                      "method", "model", "model_sha256", "adapter", "adapter_sha256", "backend",
+                      "backend_sha256", "min_steps", "task_sha256", "goal_status"):
+            assert field in record, field
+        assert record["method"] == "embodied" and record["calls"] == 1
+        assert record["outputs"][0]["text"] is not None and len(record["outputs"][0]["prompt_sha256"]) == 64
+    by_id = {r["task_id"]: r for r in records}
+    assert by_id["t000"]["success"] and by_id["t000"]["gcr"] == 1.0
+    # An empty plan is executable and unsuccessful, as in the paper's code.
+    assert by_id["t001"]["plan"] == [] and by_id["t001"]["executable"] and not by_id["t001"]["success"]
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    assert manifest["settings"] == SETTINGS and manifest["planner"]["name"] == "embodied"
+    assert manifest["backend"] == json.loads(json.dumps(llm.ScriptedBackend({}).identity()))
+
+
+def test_resume_skips_done_tasks_and_matches_an_uninterrupted_run(tmp_path):
+    planner, backend = mldt.make_planner("oracle"), None
+    clean = evaluate.run(TASKS, planner, backend, tmp_path / "clean", SETTINGS, progress=False)
+    evaluate.run(TASKS[:2], planner, backend, tmp_path / "resumed", SETTINGS, progress=False)
+    resumed = evaluate.run(TASKS, planner, backend, tmp_path / "resumed", SETTINGS, progress=False)
+    assert [evaluate.comparable(r) for r in resumed] == [evaluate.comparable(r) for r in clean]
+    ids = [json.loads(l)["task_id"] for l in (tmp_path / "resumed" / "records.jsonl").read_text().splitlines()]
+    assert sorted(ids) == [t.task_id for t in TASKS]
+
+
+def test_a_torn_last_line_is_dropped_with_a_note_and_rerun(tmp_path, capsys):
+    planner = mldt.make_planner("oracle")
+    evaluate.run(TASKS[:3], planner, None, tmp_path, SETTINGS, progress=False)
+    path = tmp_path / "records.jsonl"
+    good = path.read_text()
+    torn = json.dumps(json.loads(good.splitlines()[0]) | {"task_id": "t003"}, sort_keys=True)[:40]
+    path.write_text(good + torn)
+    records = evaluate.run(TASKS, planner, None, tmp_path, SETTINGS, progress=False)
+    assert "torn line" in capsys.readouterr().err
+    lines = path.read_text().splitlines()
+    assert [json.loads(l)["task_id"] for l in lines] == [t.task_id for t in TASKS]
+    assert all(r["success"] for r in records)
+
+
+def test_a_damaged_line_in_the_middle_is_refused(tmp_path):
+    evaluate.run(TASKS[:3], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+    path = tmp_path / "records.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join([lines[0], "{not json", lines[2]]) + "\n")
+    with pytest.raises(evaluate.RunError, match="line 2"):
+        evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+
+
+def test_changed_settings_are_refused_naming_each_difference(tmp_path):
+    evaluate.run(TASKS[:1], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+    changed = SETTINGS | {"demos": 3, "rules": "vh", "limit": 5}
+    with pytest.raises(evaluate.RunError) as err:
+        evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, changed, progress=False)
+    message = str(err.value)
+    assert "settings.demos: 0 (in the run) -> 3 (now)" in message
+    assert "settings.rules: 'mldt' (in the run) -> 'vh' (now)" in message
+    assert "limit" not in message           # a run may grow with a larger --limit
+    with pytest.raises(evaluate.RunError, match="backend"):
+        evaluate.run(TASKS, mldt.make_planner("oracle"), llm.ScriptedBackend({}), tmp_path, SETTINGS,
+                     progress=False)
+    # Nothing was lost: the refused calls left the run as it was.
+    assert len((tmp_path / "records.jsonl").read_text().splitlines()) == 1
+
+
+def test_changed_task_data_is_refused(tmp_path):
+    evaluate.run(TASKS[:1], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+    other = tiny_task(2)
+    moved = sim.Task(task_id="t000", dataset="indistribution", scene=other.scene, goal=other.goal,
+                     min_steps=other.min_steps, meta={})
+    with pytest.raises(evaluate.RunError, match="different task data"):
+        evaluate.run([moved], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+
+
+def test_prompt_too_long_is_recorded_and_the_run_goes_on(tmp_path):
+    reference = reference_backend(TASKS)
+
+    def answer(prompt):
+        if prompt == mldt.reference_outputs(TASKS[2], "embodied")[0][1]:
+            raise llm.PromptTooLong(9999, 2048)
+        return reference.complete(prompt, 256).text
+
+    records = evaluate.run(TASKS, mldt.make_planner("embodied"), llm.ScriptedBackend(answer), tmp_path,
+                           SETTINGS, progress=False)
+    failed = records[2]
+    assert failed["error_type"] == evaluate.PROMPT_TOO_LONG and "9999" in failed["message"]
+    assert not failed["executable"] and not failed["success"] and failed["plan"] == []
+    assert all(r["success"] for i, r in enumerate(records) if i != 2)
+    assert evaluate.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
+
+
+KILL_SCRIPT = textwrap.dedent("""
+    import sys, time
+    sys.path[:0] = [{root!r}, {tests!r}]
+    import evaluate, llm, mldt
+    from test_evaluate import TASKS, SETTINGS, reference_backend
+    reference = reference_backend(TASKS)
+    def slow(prompt):
+        time.sleep(0.3)
+        return reference.complete(prompt, 256).text
+    evaluate.run(TASKS, mldt.make_planner("embodied"), llm.ScriptedBackend(slow), sys.argv[1], SETTINGS,
+                 progress=False)
+""")
+
+
+def test_killing_a_run_and_starting_again_loses_and_repeats_nothing(tmp_path):
+    script = tmp_path / "kill_me.py"
+    script.write_text(KILL_SCRIPT.format(root=str(ROOT), tests=str(ROOT / "tests")))
+    run_dir = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, str(script), str(run_dir)])
+    records = run_dir / "records.jsonl"
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not records.exists() or len(records.read_text().splitlines()) < 2):
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done_before = len(records.read_text().splitlines())
+    assert 2 <= done_before < len(TASKS)
+    resumed = evaluate.run(TASKS, mldt.make_planner("embodied"), reference_backend(TASKS), run_dir, SETTINGS,
+                           progress=False)
+    clean = evaluate.run(TASKS, mldt.make_planner("embodied"), reference_backend(TASKS), tmp_path / "clean",
+                         SETTINGS, progress=False)
+    assert [evaluate.comparable(r) for r in resumed] == [evaluate.comparable(r) for r in clean]
+    assert sorted(json.loads(l)["task_id"] for l in records.read_text().splitlines()) == \
+        [t.task_id for t in TASKS]
+
+
+# ----------------------------------------------------------------------------- metrics
+
+def record(success, executable, status=(), min_steps=10, error=None, **extra):
+    return {"success": success, "executable": executable, "error_type": error, "min_steps": min_steps,
+            "goal_status": {f"k{i}": list(s) for i, s in enumerate(status)},
+            "gcr": (sum(min(m, r) for m, r in status) / sum(r for _, r in status)) if status else 1.0,
+            "calls": extra.get("calls", 1), "tokens_in": 10, "tokens_out": 5, "seconds": 1.0,
+            "llm_seconds": 0.5}
+
+
+def test_metrics_follow_the_papers_definitions():
+    records = [record(True, True, [(1, 1)]), record(False, True, [(0, 2)]),        # empty plan: executable
+               record(False, False, [(1, 2), (3, 1)], error="affordance"),
+               record(False, False, [(0, 1)], error="prompt_too_long")]
+    m = evaluate.metrics(records)
+    assert (m["sr"], m["exe"]) == (25.0, 50.0)
+    assert m["errors"] == {"affordance": 1, "prompt_too_long": 1}
+    # Micro recall caps surplus objects at the required count: (1 + 0 + 1 + 1 + 0) / (1 + 2 + 2 + 1 + 1).
+    assert m["gcr"] == pytest.approx(100 * 3 / 7)
+    assert m["llm_seconds"] == 0.5 and m["calls"] == 1.0
+
+
+def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
+    records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
+    m = evaluate.metrics(records)
+    assert (m["sr"] * 4) == int(m["sr"] * 4) and (m["exe"] * 4) == int(m["exe"] * 4)
+    assert m["sr"] == 100 * sum(i % 7 == 0 for i in range(400)) / 400
+
+
+def test_min_step_bins_cover_every_record_once():
+    records = [record(s % 2 == 0, True, min_steps=s) for s in (4, 9, 10, 25, 61, 130)]
+    bins = evaluate.sr_by_min_steps(records)
+    assert sum(b["n"] for b in bins) == len(records)
+    assert [b["bin"] for b in bins] == ["0-9", "10-19", "20-29", "60-79", "100+"]
+    assert bins[0]["sr"] == 50.0
+
+
+def test_progress_line_reports_done_sr_and_eta():
+    import io
+    stream = io.StringIO()
+    progress = evaluate.Progress(4, [{"success": True}], "indistribution/mldt", stream=stream)
+    progress.update({"success": False})
+    progress.finish()
+    out = stream.getvalue()
+    assert "resuming, 1/4 tasks already done" in out
+    assert "2/4 tasks, SR 50.0 %" in out and "ETA" in out
+
+
+def test_a_run_directory_in_use_by_another_process_is_refused(tmp_path):
+    pytest.importorskip("fcntl")
+    evaluate.run(TASKS[:1], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, sys, time
+        handle = open({str(tmp_path / '.lock')!r}, "a")
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        print("locked", flush=True)
+        time.sleep(30)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with pytest.raises(evaluate.RunError, match="in use by another running evaluation"):
+            evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert len(evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)) == 6

@@ -1,0 +1,122 @@
+"""reproduce.py and the commands: a recorded run ships, replays to the same records, spot-checks,
+and `mldt eval` / `mldt report` work end to end."""
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+import evaluate
+import reproduce
+from test_evaluate import TASKS, reference_backend
+
+LOAD = {"indistribution": TASKS, "longtasks": TASKS[:3]}
+load = lambda dataset: [t.__class__(t.task_id, dataset, t.scene, t.goal, t.min_steps, t.meta)
+                        for t in LOAD.get(dataset, [])]
+
+
+@pytest.fixture()
+def shipped(tmp_path):
+    """A 'live' run (a scripted backend that fails t001 and t002) recorded, finished and shipped."""
+    live = reference_backend(load("indistribution") + load("longtasks"), broken={"t001", "t002"})
+    dirs = reproduce.live_run(plan=(("oracle", 0), ("embodied", 0)), out_root=tmp_path / "live",
+                              backend=live, load=load, progress=False, transcripts=tmp_path / "transcripts")
+    files = reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    return tmp_path, dirs, files, live
+
+
+def test_identical_requests_are_computed_once_across_sets(shipped):
+    *_, live = shipped
+    # longtasks holds the same three scenes and goals as t000-t002: their prompts were all answered
+    # from the shared transcript, so the backend saw each distinct prompt once.
+    assert len(live.calls) == len(set(live.calls)) == len(TASKS)
+
+
+def test_finished_runs_ship_with_their_manifests(shipped):
+    root, dirs, files, _ = shipped
+    names = sorted(str(f.relative_to(root / "transcripts")) for f in files)
+    # The oracle makes no calls and needs no transcript; empty sets ship nothing.
+    assert names == ["embodied-smollm2-135m-n0/indistribution.manifest.json",
+                     "embodied-smollm2-135m-n0/longtasks.manifest.json"]
+    manifest = json.loads((root / "transcripts" / names[0]).read_text())
+    assert manifest["settings"]["method"] == "embodied" and manifest["backend"]["kind"] == "scripted"
+    assert manifest["transcript"] == "smollm2-135m.jsonl.gz"
+    assert (root / "transcripts" / "smollm2-135m.jsonl.gz").is_file()
+
+
+def test_replaying_shipped_transcripts_gives_the_same_records(shipped):
+    root, dirs, *_ = shipped
+    replayed = reproduce.replay_shipped(root / "reproduce", root / "transcripts", progress=False, load=load)
+    assert len(replayed) == 2
+    for run_dir in replayed:
+        original = root / "live" / run_dir.parent.name / run_dir.name
+        _, want = evaluate.load_run(original)
+        manifest, got = evaluate.load_run(run_dir)
+        by_id = {r["task_id"]: evaluate.comparable(r) for r in want}
+        assert [evaluate.comparable(r) for r in got] == [by_id[r["task_id"]] for r in got]
+        assert manifest["backend"] == evaluate.load_run(original)[0]["backend"]
+
+
+def test_spot_check_counts_byte_identical_completions(shipped):
+    root, *_ = shipped
+    same = reference_backend(load("indistribution") + load("longtasks"), broken={"t001", "t002"})
+    check = reproduce.spot_check(2, live=same, transcripts=root / "transcripts",
+                                 methods=(("embodied", 0),), progress=False, load=load)
+    assert (check["compared"], check["matched"], check["tasks"]) == (4, 4, 4)
+    better = reference_backend(load("indistribution") + load("longtasks"))   # answers t001 too
+    check = reproduce.spot_check(2, live=better, transcripts=root / "transcripts",
+                                 methods=(("embodied", 0),), progress=False, load=load)
+    assert (check["compared"], check["matched"]) == (4, 2)
+    assert check["mismatches"][0]["shipped"] == "" and check["mismatches"][0]["live"]
+
+
+def test_a_resumed_live_run_is_not_recomputed(shipped):
+    root, *_ = shipped
+    silent = reference_backend([], broken=())             # would answer "" to everything
+    reproduce.live_run(plan=(("embodied", 0),), out_root=root / "live", backend=silent, load=load,
+                       progress=False, transcripts=root / "transcripts")
+    assert silent.calls == []
+
+
+def parser():
+    p = argparse.ArgumentParser()
+    evaluate.register(p.add_subparsers())
+    return p
+
+
+def test_eval_command_runs_resumes_and_refuses_other_settings(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["eval", "--dataset", "indistribution", "--method", "oracle", "--run", str(run), "--limit", "2"]
+    args = parser().parse_args(argv)
+    assert args.run(args) == 0
+    out = capsys.readouterr().out
+    assert "indistribution/oracle: SR 100.00 %, Exe 100.00 %" in out and "over 2 tasks" in out
+    args = parser().parse_args(argv[:-1] + ["3"])           # a larger --limit continues the run
+    assert args.run(args) == 0
+    assert len((run / "records.jsonl").read_text().splitlines()) == 3
+    args = parser().parse_args(argv + ["--rules", "vh"])
+    assert args.run(args) == 2
+    err = capsys.readouterr().err
+    assert "different settings" in err and "settings.rules: 'mldt' (in the run) -> 'vh' (now)" in err
+
+
+def test_report_command_builds_the_page_from_run_dirs(shipped, tmp_path, capsys):
+    root, dirs, *_ = shipped
+    args = parser().parse_args(["report", "--runs", str(root / "live"), "--out", str(tmp_path / "rep")])
+    assert args.run(args) == 0
+    assert "report:" in capsys.readouterr().out
+    table2 = (tmp_path / "rep" / "table2.md").read_text()
+    assert "embodied" in table2 and "oracle" in table2
+    table1 = (tmp_path / "rep" / "table1.md").read_text()
+    assert "| In-Distribution | 100 |" in table1          # Table 1 describes the kit's shipped test sets
+
+
+def test_spot_check_compares_at_most_its_budget_per_task():
+    import llm
+    shipped, live = llm.ScriptedBackend({"a": "x", "b": "y"}), llm.ScriptedBackend({"a": "x", "b": "z"})
+    check = reproduce.SpotCheck(live, shipped, budget=1)
+    for prompts in (["a", "b"], ["b", "a"]):
+        check.next_task()
+        assert [check.complete(p, 8).text for p in prompts] == [{"a": "x", "b": "y"}[p] for p in prompts]
+    assert (check.compared, check.matched) == (2, 1) and live.calls == ["a", "b"]

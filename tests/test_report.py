@@ -1,0 +1,187 @@
+"""report.py: tables (Markdown + CSV), hand-written SVG figures, a self-contained report.html that a
+real headless Chromium renders (not blank)."""
+from __future__ import annotations
+
+import csv
+import io
+import shutil
+import struct
+import subprocess
+import xml.etree.ElementTree as ET
+import zlib
+
+import pytest
+
+import evaluate
+import mldt
+import report
+from test_evaluate import SETTINGS, reference_backend, tiny_task
+
+FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
+TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "runs")
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """Real runs (oracle; Embodied with N=3 and a scripted backend that fails some tasks) on tiny
+    tasks in two datasets, and the report built from them."""
+    root = tmp_path_factory.mktemp("runs")
+    tasks = {d: [tiny_task(i, d) for i in range(4)] for d in ("indistribution", "longtasks")}
+    dirs = []
+    for dataset, ts in tasks.items():
+        settings = SETTINGS | {"dataset": dataset}
+        dirs.append(root / "oracle" / dataset)
+        evaluate.run(ts, mldt.make_planner("oracle"), None, dirs[-1], settings | {"method": "oracle"},
+                     progress=False)
+        dirs.append(root / "embodied" / dataset)
+        evaluate.run(ts, mldt.make_planner("embodied"), reference_backend(ts, broken={"t001", "t002"}),
+                     dirs[-1], settings | {"demos": 3}, progress=False)
+    out = root / "report"
+    path = report.build_report(dirs, out, tasks_by_dataset=tasks)
+    return out, path, dirs
+
+
+def test_every_table_is_written_as_markdown_and_csv(built):
+    out, _, _ = built
+    for name in TABLES:
+        md = (out / f"{name}.md").read_text()
+        rows = list(csv.reader(io.StringIO((out / f"{name}.csv").read_text())))
+        assert md.count("\n") == len(rows) + 1, name        # header, rule, one line per row
+        assert all(len(r) == len(rows[0]) for r in rows), name
+
+
+def test_table2_pools_our_runs_and_quotes_the_papers(built):
+    out, _, dirs = built
+    rows = list(csv.DictReader(io.StringIO((out / "table2.csv").read_text())))
+    ours = {r["method"]: r for r in rows}
+    records = [r for d in dirs if "embodied" in str(d) for r in evaluate.load_run(d)[1]]
+    m = evaluate.metrics(records)
+    assert ours["embodied"]["SR / Exe (ours, pooled)"].startswith(f"{m['sr']:.2f} / {m['exe']:.2f}")
+    assert "(8 tasks, 2/4 sets)" in ours["embodied"]["SR / Exe (ours, pooled)"]
+    paper = report.load_paper()
+    assert ours["embodied"]["Llama-13B (paper, fine-tuned)"] == "{:.2f} / {:.2f}".format(
+        *paper["table2"]["rows"]["embodied"][4])
+    assert ours["oracle"]["SR / Exe (ours, pooled)"].startswith("100.00 / 100.00")
+
+
+def test_table3_holds_demo_runs_with_longtasks_and_the_papers_gpt_numbers(built):
+    out, _, _ = built
+    rows = list(csv.DictReader(io.StringIO((out / "table3.csv").read_text())))
+    assert [r["method"] for r in rows] == ["embodied"]
+    assert rows[0]["GPT-4, LongTasks (paper)"] == "74.00 / 80.00"
+    assert rows[0]["SR / Exe LongTasks (ours)"] != "-"
+
+
+def test_table1_computes_the_papers_columns(built):
+    out, _, _ = built
+    rows = {r["dataset"]: r for r in csv.DictReader(io.StringIO((out / "table1.csv").read_text()))}
+    tasks = [tiny_task(i) for i in range(4)]
+    goals = sum(len(t.goal) for t in tasks) / 4
+    assert rows["In-Distribution"]["goals number (ours)"] == f"{goals:.2f}"
+    assert rows["In-Distribution"]["goals number (paper)"] == "3.40"
+    assert rows["NovelScenes"]["tasks"] == "-"
+
+
+def test_stats_follow_complexity_calculation():
+    task = tiny_task(3)            # inside_milk_149: 4, closed_149: 1
+    stats = report.dataset_stats([task])
+    assert stats["goals number"] == 2
+    assert stats["objects number"] == 4 + 1           # milks to move + one target id
+    assert stats["objects variety"] == 2              # {milk} and {149}
+
+
+def test_figures_are_valid_svg_with_axes_legends_and_the_papers_bars(built):
+    out, _, _ = built
+    for name in FIGURES:
+        root = ET.fromstring((out / f"{name}.svg").read_text())
+        assert root.tag == "{http://www.w3.org/2000/svg}svg", name
+        texts = [t.text for t in root.iter("{http://www.w3.org/2000/svg}text")]
+        assert "SR (%)" in texts, name
+    pooled = (out / "fig_table2.svg").read_text()
+    assert "paper: Llama-13B (fine-tuned)" in pooled and "kit: " in pooled and "url(#fig-table2-h" in pooled
+    fig6 = ET.fromstring((out / "fig6.svg").read_text())
+    bars = [r for r in fig6.iter("{http://www.w3.org/2000/svg}rect") if r.find("{http://www.w3.org/2000/svg}title") is not None]
+    assert len(bars) == 4                            # 2 methods x 2 datasets with runs
+
+
+def test_the_page_is_self_contained_and_labels_the_papers_numbers(built):
+    _, path, _ = built
+    page = path.read_text()
+    assert page.count("<svg") == len(FIGURES)
+    for external in ("http://", "https://", "src=", "<link", "@import"):
+        assert external not in page.replace('xmlns="http://www.w3.org/2000/svg"', ""), external
+    assert "only as a figure" in page and "(paper" in page
+    assert page.count("<table>") == len(TABLES)
+
+
+def test_same_runs_give_the_same_tables(built, tmp_path):
+    out, _, dirs = built
+    again = report.build_report(dirs, tmp_path, tasks_by_dataset={})
+    for name in ("table2", "table3", "per_dataset", "errors", "steps"):
+        assert (tmp_path / f"{name}.csv").read_bytes() == (out / f"{name}.csv").read_bytes()
+    assert (tmp_path / "fig6.svg").read_bytes() == (out / "fig6.svg").read_bytes()
+    assert again.name == "report.html"
+
+
+# ----------------------------------------------------------------------------- headless browser
+
+def png_pixels(data: bytes) -> tuple[int, int, int, list[bytes]]:
+    """Decode an 8-bit RGB/RGBA PNG (what Chromium writes): width, height, channels, rows."""
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, idat, header = 8, b"", None
+    while pos < len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        chunk = data[pos + 8:pos + 8 + length]
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", chunk)
+        elif kind == b"IDAT":
+            idat += chunk
+        pos += 12 + length
+    width, height, depth, color = header[:4]
+    assert depth == 8 and color in (2, 6)
+    channels = 3 if color == 2 else 4
+    raw, stride, rows, previous = zlib.decompress(idat), width * channels, [], bytearray(width * channels)
+    for y in range(height):
+        kind, line = raw[y * (stride + 1)], bytearray(raw[y * (stride + 1) + 1:(y + 1) * (stride + 1)])
+        for i in range(stride):
+            a = line[i - channels] if i >= channels else 0
+            b, c = previous[i], previous[i - channels] if i >= channels else 0
+            if kind == 1:
+                line[i] = (line[i] + a) & 255
+            elif kind == 2:
+                line[i] = (line[i] + b) & 255
+            elif kind == 3:
+                line[i] = (line[i] + (a + b) // 2) & 255
+            elif kind == 4:
+                p = a + b - c
+                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                line[i] = (line[i] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 255
+        rows.append(bytes(line))
+        previous = line
+    return width, height, channels, rows
+
+
+def chromium() -> str | None:
+    return next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")
+                 if shutil.which(n)), None)
+
+
+@pytest.mark.skipif(chromium() is None, reason="no Chromium here (apt-get install chromium)")
+def test_report_renders_in_headless_chromium(built, tmp_path):
+    _, path, _ = built
+    shot = tmp_path / "shot.png"
+    subprocess.run([chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1200,1600",
+                    f"--screenshot={shot}", path.resolve().as_uri()],
+                   check=True, capture_output=True, timeout=120)
+    width, height, channels, rows = png_pixels(shot.read_bytes())
+    assert (width, height) == (1200, 1600)
+    coloured = dark = 0
+    for row in rows[::4]:
+        for x in range(0, width * channels, channels * 4):
+            r, g, b = row[x], row[x + 1], row[x + 2]
+            dark += r + g + b < 200                     # text and axes
+            coloured += max(r, g, b) - min(r, g, b) > 60  # the bars of the figures
+    assert dark > 500, "the page rendered without text"
+    assert coloured > 200, "the page rendered without coloured bars"
