@@ -1,0 +1,639 @@
+"""Grading course assignments: submissions, feedback, leaderboards, planner plugins, prompt export.
+
+`mldt grade SUBMISSION --dataset D [--method FORMAT]` grades one JSONL submission, one line per task:
+
+    {"task_id": "...", "plan": ["[walk] <kitchen> (50)", ...]}      VirtualHome script lines, or
+    {"task_id": "...", "output": "walk('kitchen(id:50)')\\n..."}     raw model text in a method's format
+
+Each task gets executable, success, goal-condition recall, the first failing step with its error type
+and message, and the unmet goal predicates; the summary gives SR, Exe and GCR overall, by dataset
+and by min-step bin (evaluate.py's metrics, so grades and runs agree). Reports are JSON and Markdown,
+byte-identical for the same submission: sorted keys, no timestamps, the file named by its file name.
+`mldt grade DIR/` grades every `*.jsonl` in a folder and writes a leaderboard (Markdown, CSV, HTML)
+ranked by SR, then Exe. `mldt export` writes the tasks and their prompts for planning outside the kit.
+
+A submission is untrusted data: it is never executed or imported. It is streamed line by line under
+`submission.LIMITS`; every malformed, duplicate, unknown, over-long or badly encoded line gets a message with its
+line number and the rest of the file is still graded. A task with no usable line counts as failed
+(error type `missing` or `invalid`: not executable, unsuccessful, no goal credit), unlike an empty
+plan, which the paper counts as executable.
+
+`load_planner(spec)` is different on purpose: it imports a student's planner (FILE.py:Class or
+module:Class) and so runs that code with the user's rights.
+"""
+from __future__ import annotations
+
+import csv
+import difflib
+import hashlib
+import html
+import importlib
+import importlib.util
+import io
+import json
+import math
+import os
+import re
+import sys
+import traceback
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any, Sequence
+
+from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
+
+
+# Submission format per method: the prompt level whose answers an `output` holds (where a run-on
+# answer is cut: prompts.GOAL_MARKER or prompts.ACTION_MARKER).
+OUTPUT_FORMATS = {"embodied": "goal", "react": "goal", "mldt-task": "goal", "mldt": "action",
+                  "mldt-goal": "action"}
+SINGLE_CALL = ("embodied", "react")
+
+
+class GradeError(Exception):
+    """Grading cannot start (no such file or dataset, bad option); the message says what to do."""
+
+
+class PlannerLoadError(Exception):
+    """A planner plugin could not be loaded; the message names the file, module or attribute."""
+
+
+# ----------------------------------------------------------------------------- grading
+
+def _split_answers(text: str, marker: str) -> list[str]:
+    """Concatenated answers, one per call: a line starting with `marker` begins the next answer."""
+    parts, current = [], []
+    for line in text.splitlines():
+        if line.strip().startswith(marker):
+            parts.append("\n".join(current))
+            current = []
+        else:
+            current.append(line)
+    return parts + ["\n".join(current)]
+
+
+def plan_from_output(parts: Sequence[str], method: str,
+                     is_list: bool = False) -> tuple[list[str], list[str], int]:
+    """Script lines, dropped lines and the number of lines cut off, from an `output`, parsed as
+    `method`'s planner parses its calls (each answer stripped, cut, then `prompts.parse_actions`).
+
+    A list holds one model answer per call, each cut where a run-on answer repeats the prompt (at
+    `# key object location:` for goal-level formats, `# task:` for action-level ones). A single string
+    is one answer for embodied/react; for mldt-task, mldt and mldt-goal it is the answers of all calls
+    concatenated, and those marker lines separate the answers."""
+    import prompts
+    marker = prompts.GOAL_MARKER if OUTPUT_FORMATS[method] == "goal" else prompts.ACTION_MARKER
+    if is_list or method in SINGLE_CALL:
+        answers = [part.strip() for part in parts]
+    else:
+        answers = [a.strip() for part in parts for a in _split_answers(part, marker)]
+    plan: list[str] = []
+    dropped: list[str] = []
+    cut = 0
+    for answer in answers:
+        kept, truncated = prompts.truncate(answer, marker)
+        if truncated:
+            cut += sum(1 for line in answer[len(kept):].split("\n") if line.strip())
+        lines, rest = prompts.parse_actions(kept)
+        plan += lines
+        dropped += rest
+    return plan, dropped, cut
+
+
+def _unrun(task, status: str, message: str, line: int | None = None, kind: str | None = None) -> dict:
+    """The record of a task that was not executed: missing or invalid."""
+    goal = {k: [0, int(c)] for k, c in sorted(task.goal.items())}
+    return _record(task, status, line, kind, plan=[], dropped=[], cut=0, executable=False, success=False,
+                   steps_run=0, failed_step=None, error_type=status, message=message, gcr=0.0,
+                   unmet=[k for k, (_, c) in goal.items() if c > 0], goal_status=goal)
+
+
+def _record(task, status: str, line: int | None, kind: str | None, plan: list[str], dropped: list[str],
+            cut: int, **fields) -> dict:
+    failed = fields["failed_step"]
+    sample = [d.strip()[:120] for d in dropped if d.strip() and not d.strip().startswith("#")
+              and d.strip() != "def task():"][:3]
+    return {"task_id": task.task_id, "dataset": task.dataset, "min_steps": task.min_steps,
+            "status": status, "line": line, "kind": kind, "steps": len(plan),
+            "failed_line": plan[failed] if failed is not None and failed < len(plan) else None,
+            "dropped": len(dropped), "dropped_sample": sample, "cut_lines": cut, **fields}
+
+
+def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
+                limits: Limits = LIMITS) -> dict:
+    """Execute one submission line on its task; the task's record."""
+    import sim
+    kind = "plan" if entry.plan is not None else "output"
+    cut = 0
+    if entry.plan is not None:
+        plan, dropped = list(entry.plan), []
+    elif method is None:
+        return _unrun(task, "invalid", 'the line holds "output": grade with --method FORMAT '
+                      f'({", ".join(OUTPUT_FORMATS)}) to say how to parse it', entry.line, kind)
+    else:
+        plan, dropped, cut = plan_from_output(entry.output, method, entry.output_is_list)
+        if len(plan) > limits.plan_steps:
+            return _unrun(task, "invalid", f"the output parses to {len(plan)} steps (the limit is "
+                          f"{limits.plan_steps})", entry.line, kind)
+    ex = sim.execute(task.scene, plan, task.goal, rules=rules)
+    return _record(task, "graded", entry.line, kind, plan, dropped, cut=cut, executable=bool(ex.executable),
+                   success=bool(ex.success), steps_run=ex.steps_run, failed_step=ex.failed_step,
+                   error_type=ex.error_type, message=ex.message, gcr=float(ex.gcr),
+                   unmet=sorted(ex.unmet),
+                   goal_status={k: [int(m), int(r)] for k, (m, r) in sorted(ex.goal_status.items())})
+
+
+def _did_you_mean(task_id: str, known: set[str]) -> str:
+    close = difflib.get_close_matches(task_id, sorted(known), n=3)
+    close.sort(key=lambda k: (-difflib.SequenceMatcher(None, task_id, k).ratio(), k))
+    return f"; did you mean {' or '.join(repr(k) for k in close)}?" if close else ""
+
+
+def _match(submission: Submission, tasks: Sequence) -> tuple[dict[str, Entry], list[Problem]]:
+    """The first valid line of each task; unknown and duplicate lines become problems."""
+    known = {t.task_id for t in tasks}
+    chosen: dict[str, Entry] = {}
+    problems = list(submission.problems)
+    for entry in submission.entries:
+        if entry.task_id not in known:
+            hint = _did_you_mean(entry.task_id, known)
+            problems.append(Problem(entry.line, "unknown_task", f"task id {entry.task_id[:80]!r} is not "
+                                    f"in the dataset graded{hint}; ignored"))
+        elif entry.task_id in chosen:
+            problems.append(Problem(entry.line, "duplicate", f"task {entry.task_id!r} already appears on "
+                                    f"line {chosen[entry.task_id].line}; the first one is graded, this "
+                                    f"one ignored", entry.task_id))
+        else:
+            chosen[entry.task_id] = entry
+    problems.sort(key=lambda p: (p.line is not None, p.line or 0, p.code))
+    return chosen, problems
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, float):
+        return None if math.isnan(value) or math.isinf(value) else round(value, 4)
+    return value
+
+
+def summary_row(records: Sequence[dict]) -> dict:
+    """SR, Exe and GCR (evaluate.py's definitions, percent) plus how many tasks were graded,
+    missing or invalid, and tasks per error type."""
+    import evaluate
+    m = evaluate.metrics(records)
+    row = {k: _finite(m[k]) for k in ("n", "success", "executable", "sr", "exe", "gcr", "gcr_mean")}
+    row["errors"] = m["errors"]
+    for status in ("graded", "missing", "invalid"):
+        row[status] = sum(r["status"] == status for r in records)
+    return row
+
+
+def summarize(records: Sequence[dict]) -> dict:
+    import evaluate
+    datasets = list(dict.fromkeys(r["dataset"] for r in records))
+    bins = []
+    edges = evaluate.MIN_STEP_BINS
+    for i, low in enumerate(edges):
+        high = edges[i + 1] if i + 1 < len(edges) else None
+        inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
+        if inside:
+            bins.append({"bin": evaluate.bin_label(low, high), **summary_row(inside)})
+    return {"overall": summary_row(records),
+            "by_dataset": {d: summary_row([r for r in records if r["dataset"] == d]) for d in datasets},
+            "by_min_steps": bins}
+
+
+def grade(submission: Submission, tasks: Sequence, method: str | None = None, rules: str = "mldt",
+          dataset: str = "", limits: Limits = LIMITS) -> dict:
+    """The report of a submission on `tasks` (every task is graded, in task order)."""
+    if method is not None and method not in OUTPUT_FORMATS:
+        raise GradeError(f"unknown --method {method!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
+    chosen, problems = _match(submission, tasks)
+    rejected: dict[str, Problem] = {}
+    for problem in problems:
+        if problem.task_id and problem.task_id not in chosen:
+            rejected.setdefault(problem.task_id, problem)
+    records = []
+    for task in tasks:
+        entry = chosen.get(task.task_id)
+        if entry is not None:
+            records.append(grade_entry(task, entry, method, rules, limits))
+        elif task.task_id in rejected:
+            bad = rejected[task.task_id]
+            records.append(_unrun(task, "invalid", f"line {bad.line}: {bad.message}", bad.line))
+        else:
+            records.append(_unrun(task, "missing", "no line for this task in the submission"))
+    if method is None and any(r["kind"] == "output" for r in records):
+        problems.append(Problem(None, "method", 'lines hold "output" but no --method was given; those '
+                                f'tasks count as invalid (choose one of {", ".join(OUTPUT_FORMATS)})'))
+    return {"submission": submission.name, "sha256": submission.sha256, "bytes": submission.bytes_read,
+            "dataset": dataset, "method": method, "rules": rules, "limits": asdict(limits),
+            "problems": [p.to_json() for p in problems], "summary": summarize(records),
+            "tasks": records}
+
+
+# ----------------------------------------------------------------------------- rendering
+
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u200b-\u200f\u202a-\u202e\u2066-\u2069\ufeff]")
+
+
+def _visible(text: Any, limit: int = 300) -> str:
+    """Untrusted text made inert for a terminal or a page: control and bidi characters shown as
+    escapes, line breaks as spaces, cut to `limit` characters."""
+    text = str(text).replace("\r\n", " ").replace("\n", " ").replace("\t", " ")
+    text = _CONTROL.sub(lambda m: f"\\u{ord(m.group()):04x}", text)
+    return text if len(text) <= limit else text[:limit - 1] + "…"
+
+
+def md(text: Any, limit: int = 300) -> str:
+    """Untrusted text for a Markdown table cell: HTML and Markdown syntax escaped."""
+    text = html.escape(_visible(text, limit), quote=False)
+    return re.sub(r"([\\`*_\[\]|#!~])", r"\\\1", text)
+
+
+def _pct(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
+
+
+def _result_text(rec: dict) -> str:
+    if rec["status"] != "graded":
+        return rec["status"]
+    if rec["success"]:
+        return "success"
+    if rec["executable"]:
+        return "executable, goal not reached"
+    return f"failed at step {rec['failed_step'] + 1} of {rec['steps']}"
+
+
+def _unmet_text(rec: dict) -> str:
+    return ", ".join(f"{k} ({m}/{r})" for k, (m, r) in rec["goal_status"].items() if m < r)
+
+
+def render_markdown(report: dict) -> str:
+    s = report["summary"]
+    out = [f"# Grade: {md(report['submission'], 120)}", "",
+           f"- dataset: {md(report['dataset'] or '-')}, {s['overall']['n']} tasks; rules `{report['rules']}`",
+           f"- output format: {md(report['method'] or 'none given (plan lines only)')}",
+           f"- file: {report['bytes']} bytes, sha256 `{report['sha256']}`", "",
+           "## Summary", "",
+           "| set | tasks | SR % | Exe % | GCR % | graded | missing | invalid |",
+           "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
+    for name, row in [("all", s["overall"]), *s["by_dataset"].items()]:
+        out.append(f"| {md(name)} | {row['n']} | {_pct(row['sr'])} | {_pct(row['exe'])} | {_pct(row['gcr'])} "
+                   f"| {row['graded']} | {row['missing']} | {row['invalid']} |")
+    out += ["", "By min-steps (the shortest plan's length):", "",
+            "| min steps | tasks | SR % | Exe % | GCR % |", "| --- | ---: | ---: | ---: | ---: |"]
+    out += [f"| {b['bin']} | {b['n']} | {_pct(b['sr'])} | {_pct(b['exe'])} | {_pct(b['gcr'])} |"
+            for b in s["by_min_steps"]]
+    errors = s["overall"]["errors"]
+    if errors:
+        out += ["", "Tasks that did not execute, by error type: "
+                + ", ".join(f"{md(k)} {v}" for k, v in errors.items()) + "."]
+    out += ["", f"## Problems in the file ({len(report['problems'])})", ""]
+    if report["problems"]:
+        out += ["| line | problem |", "| ---: | --- |"]
+        out += [f"| {p['line'] if p['line'] is not None else '-'} | {md(p['message'], 400)} |"
+                for p in report["problems"]]
+    else:
+        out.append("None.")
+    out += ["", "## Tasks", "",
+            "GCR is goal-condition recall; a failing step is numbered from 1; GCR and unmet goals "
+            "are read in the state where execution stopped.", "",
+            "| task | set | min steps | result | GCR % | failing step | error | message | unmet goals (met/required) |",
+            "| --- | --- | ---: | --- | ---: | --- | --- | --- | --- |"]
+    for rec in report["tasks"]:
+        step = md(rec["failed_line"], 120) if rec["failed_line"] else ""
+        notes = [rec["message"] or ""]
+        if rec["dropped"] and rec["kind"] == "output":
+            shown = "; ".join(rec["dropped_sample"])
+            notes.append(f"({rec['dropped']} output lines were not actions"
+                         + (f", e.g. {shown})" if shown else ", comments only)"))
+        if rec["cut_lines"]:
+            notes.append(f"({rec['cut_lines']} lines after a repeated prompt line were cut off, as the "
+                         f"planner cuts a run-on answer)")
+        note = " ".join(n for n in notes if n)
+        out.append(f"| {md(rec['task_id'], 80)} | {md(rec['dataset'])} | {rec['min_steps']} "
+                   f"| {_result_text(rec)} | {100 * rec['gcr']:.1f} | {step} | {md(rec['error_type'] or '')} "
+                   f"| {md(note)} | {md(_unmet_text(rec))} |")
+    return "\n".join(out) + "\n"
+
+
+def render_json(report: dict) -> str:
+    return json.dumps(report, sort_keys=True, indent=1, ensure_ascii=True) + "\n"
+
+
+# ----------------------------------------------------------------------------- leaderboards
+
+def leaderboard(reports: Sequence[dict]) -> list[dict]:
+    """Rows ranked by SR, then Exe (ties share a rank; name order within a tie)."""
+    rows = []
+    for rep in reports:
+        o = rep["summary"]["overall"]
+        rows.append({"submission": rep["submission"], "tasks": o["n"], "sr": o["sr"] or 0.0,
+                     "exe": o["exe"] or 0.0, "gcr": o["gcr"], "graded": o["graded"],
+                     "missing": o["missing"], "invalid": o["invalid"],
+                     "problems": len(rep["problems"]), "sha256": rep["sha256"]})
+    rows.sort(key=lambda r: (-r["sr"], -r["exe"], r["submission"]))
+    for i, row in enumerate(rows):
+        same = i and (row["sr"], row["exe"]) == (rows[i - 1]["sr"], rows[i - 1]["exe"])
+        row["rank"] = rows[i - 1]["rank"] if same else i + 1
+    return rows
+
+
+LEADERBOARD_COLUMNS = ("rank", "submission", "sr", "exe", "gcr", "tasks", "graded", "missing",
+                       "invalid", "problems", "sha256")
+_HEADINGS = {"sr": "SR %", "exe": "Exe %", "gcr": "GCR %"}
+
+
+def _cell(row: dict, key: str) -> str:
+    return _pct(row[key]) if key in _HEADINGS else str(row[key])
+
+
+def leaderboard_markdown(rows: Sequence[dict], title: str) -> str:
+    cols = LEADERBOARD_COLUMNS[:-1]
+    out = [f"# {md(title)}", "", "Ranked by SR, then Exe.", "",
+           "| " + " | ".join(_HEADINGS.get(c, c) for c in cols) + " |",
+           "| " + " | ".join("---" if c == "submission" else "---:" for c in cols) + " |"]
+    out += ["| " + " | ".join(md(_cell(r, c), 120) for c in cols) + " |" for r in rows]
+    return "\n".join(out) + "\n"
+
+
+def leaderboard_csv(rows: Sequence[dict]) -> str:
+    def safe(text: str) -> str:      # a spreadsheet would run a cell starting like a formula
+        text = _visible(text, 200)
+        return "'" + text if text[:1] in ("=", "+", "-", "@") else text
+    buffer = io.StringIO()
+    writer = csv.writer(buffer, lineterminator="\n")
+    writer.writerow(LEADERBOARD_COLUMNS)
+    for row in rows:
+        writer.writerow([safe(row[c]) if c == "submission" else _cell(row, c) for c in LEADERBOARD_COLUMNS])
+    return buffer.getvalue()
+
+
+def _page(title: str, body: str) -> str:
+    """A self-contained HTML page in the style of the kit's report (report.py's CSS)."""
+    import report
+    esc = html.escape(title)
+    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">\n<title>{esc}</title>\n'
+            f"<style>{report.CSS}</style></head><body>\n<h1>{esc}</h1>\n{body}\n</body></html>\n")
+
+
+def leaderboard_html(rows: Sequence[dict], title: str) -> str:
+    cols = LEADERBOARD_COLUMNS[:-1]
+    head = "".join(f"<th>{html.escape(_HEADINGS.get(c, c))}</th>" for c in cols)
+    numeric = ' class="n"'
+    body = "".join("<tr>" + "".join(
+        f"<td{'' if c == 'submission' else numeric}>{html.escape(_visible(_cell(r, c), 120))}</td>"
+        for c in cols) + "</tr>\n" for r in rows)
+    note = ('<p class="note">Ranked by SR, then Exe (ties share a rank). SR: tasks whose goal was reached; '
+            "Exe: tasks whose plan ran without a failing step (an empty plan counts); GCR: goal "
+            "conditions met over all goal conditions. Missing and invalid tasks count as failed.</p>")
+    return _page(title, f"{note}\n<table>\n<tr>{head}</tr>\n{body}</table>")
+
+
+# ----------------------------------------------------------------------------- files and datasets
+
+def write_text_atomic(path: Path, text: str) -> None:
+    import evaluate
+    evaluate.write_text_atomic(path, text)
+
+
+def load_dataset(spec: str, split: str = "test") -> list:
+    """Tasks of one dataset, a comma-separated list of them, or `all` (the four test sets)."""
+    import datagen
+    names = list(datagen.DATASETS) if spec == "all" else [n.strip() for n in spec.split(",") if n.strip()]
+    unknown = [n for n in names if n not in datagen.DATASETS]
+    if unknown or not names:
+        raise GradeError(f"unknown dataset {', '.join(unknown) or spec!r}; choose from "
+                         f"{', '.join(datagen.DATASETS)} or all")
+    try:
+        tasks = [t for n in names for t in datagen.load_tasks(n, split)]
+    except (FileNotFoundError, ValueError) as err:
+        raise GradeError(f"cannot load dataset {spec!r} (split {split!r}): {err}") from None
+    seen: set[str] = set()
+    for t in tasks:
+        if t.task_id in seen:
+            raise GradeError(f"task id {t.task_id!r} occurs in more than one dataset; grade them one by one")
+        seen.add(t.task_id)
+    return tasks
+
+
+def grade_file(path: str | os.PathLike, tasks: Sequence, method: str | None = None, rules: str = "mldt",
+               dataset: str = "", limits: Limits = LIMITS) -> dict:
+    return grade(read_submission(path, limits), tasks, method, rules, dataset, limits)
+
+
+def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathLike, method: str | None = None,
+                 rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS) -> list[dict]:
+    """Grade every `*.jsonl` file in `folder` (not its subfolders), write each report and the
+    leaderboard into `out`; the leaderboard rows."""
+    folder, out = Path(folder), Path(out)
+    candidates = sorted(p for p in folder.iterdir() if p.suffix == ".jsonl")
+    for link in (p for p in candidates if p.is_symlink()):
+        print(f"note: skipping {link.name!r}: a symbolic link (copy the file itself to grade it)",
+              file=sys.stderr)
+    files = [p for p in candidates if p.is_file() and not p.is_symlink()]
+    if not files:
+        raise GradeError(f"no *.jsonl submissions in folder {folder.name!r}")
+    reports = []
+    for path in files:
+        report = grade_file(path, tasks, method, rules, dataset, limits)
+        write_text_atomic(out / f"{path.stem}.grade.json", render_json(report))
+        write_text_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
+        reports.append(report)
+    rows = leaderboard(reports)
+    title = f"Leaderboard: {dataset}" + (f" ({method} outputs)" if method else "")
+    write_text_atomic(out / "leaderboard.md", leaderboard_markdown(rows, title))
+    write_text_atomic(out / "leaderboard.csv", leaderboard_csv(rows))
+    write_text_atomic(out / "leaderboard.html", leaderboard_html(rows, title))
+    return rows
+
+
+# ----------------------------------------------------------------------------- export
+
+def export_tasks(tasks: Sequence, method: str, demos: int = 0) -> list[dict]:
+    """Each task with the prompts `method`'s planner sends first, rendered by that planner itself
+    (asked through a backend that answers nothing), for students who plan outside the kit.
+
+    For mldt and mldt-goal only the task-level prompts are known ahead; the action-level prompt of
+    each subtask is `action_prompt` with `{subtask}` replaced (demos would depend on the subtask, so
+    those two methods export with demos=0 only)."""
+    import mldt
+    import prompts
+    from llm import ScriptedBackend
+    if method not in OUTPUT_FORMATS:
+        raise GradeError(f"unknown --method {method!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
+    if demos and OUTPUT_FORMATS[method] == "action":
+        raise GradeError(f"{method} with demos: its action-level prompts retrieve demos for each subtask "
+                         f"the model writes, so they cannot be exported ahead; export with --demos 0, "
+                         f"or write a planner plugin (mldt eval --planner)")
+    planner = mldt.make_planner(method, demos=demos)
+    rows = []
+    for task in tasks:
+        result = planner.plan(task, ScriptedBackend({}, default=""))
+        row = {"task_id": task.task_id, "dataset": task.dataset, "min_steps": task.min_steps,
+               "method": method, "demos": demos, "goal": dict(sorted(task.goal.items())),
+               "prompts": [{"level": o["level"], "prompt": o["prompt"], "stop": list(mldt.STOP[o["level"]])}
+                           for o in result.outputs]}
+        if OUTPUT_FORMATS[method] == "action":
+            row["action_prompt"] = prompts.action_header() + prompts.action_body("{subtask}")
+            row["action_stop"] = list(mldt.STOP["action"])
+        rows.append(row)
+    return rows
+
+
+def export_jsonl(rows: Sequence[dict]) -> str:
+    return "".join(json.dumps(row, sort_keys=True, ensure_ascii=False) + "\n" for row in rows)
+
+
+# ----------------------------------------------------------------------------- planner plugins
+
+def _import_file(path: Path):
+    if not path.is_file():
+        raise PlannerLoadError(f"planner file not found: {path}")
+    name = "mldt_planner_" + re.sub(r"\W", "_", path.stem)
+    spec = importlib.util.spec_from_file_location(name, path)
+    if spec is None or spec.loader is None:
+        raise PlannerLoadError(f"cannot import {path} as Python (is it a .py file?)")
+    module = importlib.util.module_from_spec(spec)
+    folder = str(path.resolve().parent)
+    if folder not in sys.path:
+        sys.path.append(folder)          # the student's helper modules, never ahead of the kit's
+    sys.modules[name] = module
+    try:
+        spec.loader.exec_module(module)
+    except SyntaxError as err:
+        del sys.modules[name]
+        raise PlannerLoadError(f"{path}:{err.lineno}: syntax error: {err.msg}") from err
+    except Exception as err:
+        del sys.modules[name]
+        where = traceback.extract_tb(err.__traceback__)[-1]
+        raise PlannerLoadError(f"importing {path} failed: {type(err).__name__}: {err} "
+                               f"(at {where.filename}:{where.lineno})") from err
+    return module
+
+
+def _import_module(name: str):
+    if os.getcwd() not in sys.path:
+        sys.path.append(os.getcwd())
+    try:
+        return importlib.import_module(name)
+    except ModuleNotFoundError as err:
+        if err.name and name.startswith(err.name):
+            raise PlannerLoadError(f"no module named {name!r}: install it, run from the folder that "
+                                   f"holds it, or give FILE.py:Class") from err
+        raise PlannerLoadError(f"importing module {name!r} failed: {err}") from err
+    except Exception as err:
+        raise PlannerLoadError(f"importing module {name!r} failed: {type(err).__name__}: {err}") from err
+
+
+def load_planner(spec: str):
+    """The planner named by `spec`: `path/to/file.py:Class` or `package.module:Class`.
+
+    This IMPORTS AND RUNS the named code with the user's rights (unlike grading a submission, which
+    only reads data). A class is instantiated with no arguments; an object (a module-level instance)
+    is used as it is. The result must have a `name` string and a `plan(task, backend)` method."""
+    source, sep, attr = spec.rpartition(":")
+    if not sep or not source or not attr:
+        raise PlannerLoadError(f"planner {spec!r}: expected FILE.py:Class or module:Class")
+    is_file = source.endswith(".py") or "/" in source or os.sep in source
+    module = _import_file(Path(source)) if is_file else _import_module(source)
+    obj: Any = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            classes = sorted(k for k, v in vars(module).items()
+                             if isinstance(v, type) and v.__module__ == module.__name__)
+            raise PlannerLoadError(f"{source} has no {attr!r}; it defines: {', '.join(classes) or 'no classes'}")
+        obj = getattr(obj, part)
+    if isinstance(obj, type):
+        try:
+            obj = obj()
+        except Exception as err:
+            raise PlannerLoadError(f"could not create {attr}() from {source}: {type(err).__name__}: {err} "
+                                   f"(a planner class must be constructible with no arguments)") from err
+    name = getattr(obj, "name", None)
+    if not isinstance(name, str) or not name.strip():
+        raise PlannerLoadError(f"{spec}: the planner lacks a `name` (a non-empty string attribute)")
+    if not callable(getattr(obj, "plan", None)):
+        raise PlannerLoadError(f"{spec}: the planner lacks a `plan(task, backend)` method")
+    return obj
+
+
+def plugin_identity(planner) -> dict:
+    """What a run's manifest should record of a plugin planner: its name, class and the sha256 of
+    its source file (so that resuming a run with changed student code can be refused)."""
+    cls = type(planner)
+    path = getattr(sys.modules.get(cls.__module__), "__file__", None)
+    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest() if path and Path(path).is_file() else None
+    return {"name": planner.name, "class": cls.__qualname__, "source": Path(path).name if path else None,
+            "source_sha256": digest}
+
+
+# ----------------------------------------------------------------------------- command line
+
+def _cmd_grade(args) -> int:
+    try:
+        tasks = load_dataset(args.dataset, args.split)
+        target = Path(args.submission)
+        if target.is_dir():
+            out = Path(args.out) if args.out else target / "grades"
+            rows = grade_folder(target, tasks, out, args.method, args.rules, args.dataset)
+            print(leaderboard_markdown(rows, f"Leaderboard: {args.dataset}"), end="")
+            print(f"reports and leaderboard.{{md,csv,html}} written to {out}", file=sys.stderr)
+            return 0
+        report = grade_file(target, tasks, args.method, args.rules, args.dataset)
+    except (GradeError, SubmissionError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    text_json, text_md = render_json(report), render_markdown(report)
+    if args.out:
+        stem = Path(report["submission"]).stem
+        write_text_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
+        write_text_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
+    sys.stdout.write(text_json if args.json else text_md)
+    return 0
+
+
+def _cmd_export(args) -> int:
+    try:
+        text = export_jsonl(export_tasks(load_dataset(args.dataset, args.split), args.method, args.demos))
+    except GradeError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    if args.out:
+        write_text_atomic(Path(args.out), text)
+        print(f"{text.count(chr(10))} tasks written to {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "grade", help="grade a submission (JSONL: plans or model outputs) or a folder of them",
+        description="Grade a JSONL submission (one {task_id, plan | output} object per line) or every "
+                    "*.jsonl file in a folder (with a leaderboard). Submissions are read as data, "
+                    "never executed.")
+    p.add_argument("submission", help="a .jsonl file, or a folder of them")
+    p.add_argument("--dataset", required=True, help="indistribution, novelscenes, noveltasks, longtasks, "
+                   "a comma-separated list, or all")
+    p.add_argument("--split", default="test", help="dataset split (default: test)")
+    p.add_argument("--method", choices=list(OUTPUT_FORMATS), default=None,
+                   help="how to parse `output` lines: the method whose output format they hold")
+    p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules (default: mldt)")
+    p.add_argument("--out", default=None, help="folder to write NAME.grade.{json,md} into (a folder "
+                   "submission: also the leaderboard; default DIR/grades)")
+    p.add_argument("--json", action="store_true", help="print the JSON report instead of the Markdown one")
+    p.set_defaults(run=_cmd_grade)
+
+    e = subparsers.add_parser(
+        "export", help="write tasks and their prompts as JSONL, for planning outside the kit",
+        description="One JSON line per task: id, dataset, goal, min-steps and the prompts the method's "
+                    "planner sends (for mldt/mldt-goal, the task-level prompts and the action-level "
+                    "template). Plan with any model, then submit the answers as `output` lines to "
+                    "`mldt grade --method M`.")
+    e.add_argument("--dataset", required=True, help="a dataset, a comma-separated list, or all")
+    e.add_argument("--split", default="test", help="dataset split (default: test)")
+    e.add_argument("--method", required=True, choices=list(OUTPUT_FORMATS))
+    e.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (default 0)")
+    e.add_argument("--out", default=None, help="file to write (default: standard output)")
+    e.set_defaults(run=_cmd_export)
