@@ -34,7 +34,17 @@ test: install model
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 reproduce: install model
-	$(PY) -m cli reproduce
+	$(PY) -m cli reproduce $(if $(LIVE),--live --ship,) $(if $(LIMIT),--limit $(LIMIT),)
+
+# Regenerate data/ (scenes, tasks, manifest) byte for byte from the generator's seeds, then the
+# demo pools that are rendered from the training split.
+data: install
+	$(PY) -m cli data
+	$(PY) -m cli demos
+
+# Benchmarks write their figures to results/bench/*.json.
+bench: install model
+	@set -e; for script in bench/bench_*.py; do echo "== $$script"; $(PY) $$script; done
 
 clean:
 	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp

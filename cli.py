@@ -10,6 +10,7 @@ import argparse
 import importlib
 import sys
 
+# evaluate.py also registers `report` and `reproduce` (from reproduce.py).
 COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "tune", "grade"]
 
 
@@ -23,15 +24,9 @@ def build_parser() -> argparse.ArgumentParser:
             if err.name == name:      # that part of the kit is not there yet
                 continue
             raise
-        module.register(sub)
-    reproduce = sub.add_parser("reproduce", help="rebuild the paper's tables (the main job)")
-    reproduce.set_defaults(run=_reproduce_missing)
+        if hasattr(module, "register"):
+            module.register(sub)
     return parser
-
-
-def _reproduce_missing(args) -> int:
-    print("error: `mldt reproduce` is not implemented yet (it lands with evaluate.py)", file=sys.stderr)
-    return 2
 
 
 def main(argv: list[str] | None = None) -> int:
