@@ -1,0 +1,724 @@
+"""Model backends: llama.cpp (GGUF, LoRA adapter, grammar), OpenAI-compatible HTTP, transcripts, scripted.
+
+Every backend answers `complete(prompt, max_tokens, stop=(), grammar=None) -> Completion` and describes
+itself with `identity()`: a JSON-able dict naming the kind, the model and its sha256, the adapter and its
+sha256, and every generation setting. A completion's `key` is the sha256 of (identity, prompt, max_tokens,
+stop, grammar); the transcript store records completions under that key and replays them, which is how
+`make reproduce` rebuilds tables without running a model. `open_backend(spec, **settings)` builds one:
+
+    smollm2-135m | path/to/model.gguf     llama.cpp through llama-cpp-python (one Llama per process)
+    http://host:port[/v1]                 OpenAI-compatible server (llm_http.py), completions or chat
+    replay:path/to/file.jsonl.gz          recorded completions (live=SPEC computes and records misses)
+
+and `record=FILE` wraps any of them in a recorder. This module knows nothing of VirtualHome; llama_cpp
+is imported only when a llama.cpp model is opened.
+
+Decoding is greedy (temperature 0) with the seed passed on every call, so an answer does not depend on
+the calls before it. `repeat_penalty` (default 1.0) applies llama.cpp's penalty; to mimic Hugging Face's
+`repetition_penalty`, which covers the whole context, the prompt tokens are fed to the penalty sampler
+too (llama-cpp-python feeds only generated ones) and `penalty_last_n=-1` covers the whole context.
+"""
+from __future__ import annotations
+
+import atexit
+import collections
+import contextlib
+import ctypes
+import functools
+import hashlib
+import inspect
+import json
+import os
+import struct
+import sys
+import tempfile
+import time
+import warnings
+import zlib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import fetch
+
+DEFAULT_N_CTX = 8192          # SmolLM2's training context; MLDT prompts with demos run 1-3k tokens
+
+
+class LLMError(RuntimeError):
+    """A backend could not answer; the message says what is wrong and what to do."""
+
+
+class ModelError(LLMError):
+    """A model or adapter file is missing, corrupt, or the adapter does not fit the model."""
+
+
+class PromptTooLong(LLMError):
+    """The prompt does not fit the context window. Planners let it propagate; evaluate.py records it."""
+
+    def __init__(self, tokens: int, n_ctx: int, detail: str = ""):
+        self.tokens, self.n_ctx = tokens, n_ctx
+        super().__init__(detail or f"the prompt has {tokens} tokens but the context window holds {n_ctx} "
+                                   "(with room for at least one generated token); use fewer demos or a larger n_ctx")
+
+
+class TranscriptMissing(LLMError):
+    """Replay found no recorded completion for a call and no live fallback was asked for."""
+
+
+class TranscriptError(LLMError):
+    """A transcript file is not readable as one (wrong format, corrupt record)."""
+
+
+@dataclass(frozen=True)
+class Completion:
+    text: str
+    tokens_in: int
+    tokens_out: int
+    seconds: float
+    finish_reason: str
+    key: str | None = None
+
+
+# ----------------------------------------------------------------------------------------------------
+# keys, checksums
+
+def canonical_json(value: Any) -> bytes:
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+
+
+def transcript_key(identity: Mapping, prompt: str, max_tokens: int, stop: Sequence[str] = (),
+                   grammar: str | None = None) -> str:
+    """The sha256 naming one completion: backend identity, prompt and every request parameter."""
+    request = {"identity": dict(identity), "prompt": prompt, "max_tokens": int(max_tokens),
+               "stop": list(stop), "grammar": grammar}
+    return hashlib.sha256(canonical_json(request)).hexdigest()
+
+
+@functools.lru_cache(maxsize=64)
+def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
+    return fetch.sha256_of(Path(path))
+
+
+def file_sha256(path: str | os.PathLike) -> str:
+    """sha256 of a file, computed once per process for a given (path, size, mtime)."""
+    stat = os.stat(path)
+    return _sha256_cached(str(Path(path).resolve()), stat.st_size, stat.st_mtime_ns)
+
+
+def default_threads() -> int:
+    """Threads for llama.cpp: 1 on a 2-CPU machine, else half the logical CPUs (the physical cores).
+
+    Measured on 2 vCPUs shared with other work (bench/bench_llm.py): 2 threads made calls 5 to 20
+    times slower than 1, because each thread waits for the other at every barrier; on an idle
+    machine they gain little (notes: prefill +10 %, decode up to 1.5x).
+    """
+    cpus = os.cpu_count() or 1
+    return 1 if cpus <= 2 else cpus // 2
+
+
+def _cut_at_stop(text: str, stop: Sequence[str]) -> str:
+    cuts = [text.find(s) for s in stop if s and s in text]
+    return text[:min(cuts)] if cuts else text
+
+
+class Backend:
+    """What every backend offers; subclasses set `_identity` and implement `complete`."""
+
+    _identity: dict
+
+    def identity(self) -> dict:
+        return json.loads(json.dumps(self._identity))      # a deep copy callers may keep
+
+    def key(self, prompt: str, max_tokens: int, stop: Sequence[str] = (), grammar: str | None = None) -> str:
+        return transcript_key(self._identity, prompt, max_tokens, stop, grammar)
+
+    def complete(self, prompt: str, max_tokens: int, stop: Sequence[str] = (),
+                 grammar: str | None = None) -> Completion:
+        raise NotImplementedError
+
+    def close(self) -> None:
+        """Release what the backend holds (nothing by default)."""
+
+
+# ----------------------------------------------------------------------------------------------------
+# scripted
+
+class ScriptedBackend(Backend):
+    """Answers from a function or a prompt -> text mapping (`default` when a prompt is not in it).
+
+    Stop sequences cut the answer as they would a model's; token counts are whitespace word counts.
+    `.calls` lists the prompts asked, in order.
+    """
+
+    def __init__(self, answer: Callable[[str], str] | Mapping[str, str], default: str = ""):
+        self._answer, self._default = answer, default
+        self._identity = {"kind": "scripted"}
+        self.calls: list[str] = []
+
+    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+        self.calls.append(prompt)
+        if callable(self._answer):
+            text = self._answer(prompt)
+        else:
+            text = self._answer.get(prompt, self._default)
+        text = _cut_at_stop(str(text), stop)
+        return Completion(text, len(prompt.split()), len(text.split()), 0.0, "stop",
+                          self.key(prompt, max_tokens, stop, grammar))
+
+
+# ----------------------------------------------------------------------------------------------------
+# llama.cpp
+
+_LLAMAS: dict[tuple, Any] = {}                   # one Llama per model configuration and process
+_LOG = collections.deque(maxlen=30)              # llama.cpp's recent warnings and errors, for messages
+_LOG_SINK = None
+
+
+def _silence_llama_logging() -> None:
+    """Route llama.cpp's log into `_LOG` (warnings and errors only) instead of stderr."""
+    global _LOG_SINK
+    if _LOG_SINK is not None:
+        return
+    import llama_cpp
+
+    state = {"keep": False}
+
+    @llama_cpp.llama_log_callback
+    def sink(level, text, user_data):
+        if level != 5:                           # ggml: 3 warn, 4 error, 5 continues the previous line
+            state["keep"] = level in (3, 4)
+        if state["keep"]:
+            _LOG.append(text.decode("utf-8", "replace"))
+
+    _LOG_SINK = sink                             # keep a reference: C holds only the pointer
+    llama_cpp.llama_log_set(sink, ctypes.c_void_p(0))
+
+
+def _close_all() -> None:
+    """Free the cached models at exit, while llama_cpp still exists (its __del__ fails later)."""
+    while _LLAMAS:
+        _LLAMAS.popitem()[1].close()
+
+
+def _recent_log() -> str:
+    text = "".join(_LOG).strip()
+    _LOG.clear()
+    return f"\nllama.cpp said: {text[-1500:]}" if text else ""
+
+
+@contextlib.contextmanager
+def _captured_stderr():
+    """Collect what C code writes to file descriptor 2 meanwhile (the list gets one string)."""
+    said: list[str] = []
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as sink:
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield said
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            said.append(sink.read().decode("utf-8", "replace"))
+
+
+def _check_gguf(path: Path, what: str, hint: str) -> None:
+    if not path.is_file():
+        raise ModelError(f"{what} {path} not found.{hint}")
+    with open(path, "rb") as handle:
+        magic = handle.read(4)
+    if magic != b"GGUF":
+        raise ModelError(f"{what} {path} is not a GGUF file (it starts with {magic!r}).{hint}")
+
+
+def _resolve_model(model: str | os.PathLike, expected_sha256: str | None) -> tuple[Path, str | None, str]:
+    """(path, expected sha256, hint for error messages) for an alias or a path."""
+    name = str(model)
+    if name in fetch.MODELS:
+        entry = fetch.MODELS[name]
+        return entry.path, expected_sha256 or entry.sha256, f" Run `make model` (or `python fetch.py {name}`)."
+    return Path(name).expanduser(), expected_sha256, " Pass an existing .gguf path or one of: " + \
+        ", ".join(sorted(fetch.MODELS)) + "."
+
+
+class LlamaBackend(Backend):
+    """A GGUF model (optionally with a GGUF LoRA adapter) through llama-cpp-python.
+
+    `model` is an alias from fetch.MODELS (its sha256 is checked) or a path. `threads` is used for
+    decoding and `threads_batch` for prompt processing (default: `default_threads()`, and
+    threads_batch follows threads). Thread counts and n_batch do not change greedy outputs, so they
+    are not part of the identity.
+    """
+
+    def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,
+                 adapter_scale: float = 1.0, n_ctx: int = DEFAULT_N_CTX, threads: int | None = None,
+                 threads_batch: int | None = None, n_batch: int = 512, temperature: float = 0.0,
+                 top_k: int = 40, top_p: float = 0.95, min_p: float = 0.05, repeat_penalty: float = 1.0,
+                 penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None):
+        if n_ctx < 16:
+            raise LLMError(f"n_ctx={n_ctx} is too small; use the model's context or a few thousand tokens")
+        if penalty_last_n == 0 or penalty_last_n < -1:
+            raise LLMError(f"penalty_last_n={penalty_last_n}: use -1 (whole context) or a positive count")
+        if repeat_penalty <= 0 or temperature < 0:
+            raise LLMError("repeat_penalty must be > 0 and temperature >= 0")
+        path, expected, hint = _resolve_model(model, expected_sha256)
+        _check_gguf(path, "model file", hint)
+        sha = file_sha256(path)
+        if expected and sha != expected:
+            raise ModelError(f"model file {path} has sha256 {sha}, expected {expected}: it is corrupt, "
+                             f"truncated or another file. Delete it and fetch it again.{hint}")
+        adapter_path = adapter_sha = None
+        if adapter is not None:
+            adapter_path = Path(adapter).expanduser()
+            _check_gguf(adapter_path, "adapter file", " Pass the path of a GGUF LoRA adapter (see tune.py).")
+            adapter_sha = file_sha256(adapter_path)
+        self.threads = max(1, threads or default_threads())
+        self.threads_batch = max(1, threads_batch or self.threads)
+        self.model_path, self.adapter_path = path, adapter_path
+        self.n_ctx, self.seed = int(n_ctx), int(seed)
+        self.sampling = {"temperature": float(temperature), "top_k": int(top_k), "top_p": float(top_p),
+                         "min_p": float(min_p), "repeat_penalty": float(repeat_penalty)}
+        self.penalty_last_n = int(penalty_last_n)
+        self._identity = {
+            "kind": "llama.cpp", "model": path.name, "model_sha256": sha,
+            "adapter": adapter_path.name if adapter_path else None, "adapter_sha256": adapter_sha,
+            "adapter_scale": float(adapter_scale) if adapter_path else None,
+            "n_ctx": self.n_ctx, **self.sampling, "penalty_last_n": self.penalty_last_n, "seed": self.seed,
+        }
+        self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
+        self._grammars: dict[str, Any] = {}
+
+    def _load(self, path: Path, adapter: Path | None, scale: float, n_batch: int):
+        load_key = (str(path.resolve()), str(adapter.resolve()) if adapter else None, scale, self.n_ctx,
+                    self.threads, self.threads_batch, n_batch)
+        if load_key in _LLAMAS:
+            return _LLAMAS[load_key]
+        _silence_llama_logging()
+        from llama_cpp import Llama
+        _LOG.clear()
+        try:
+            llama = Llama(model_path=str(path), lora_path=str(adapter) if adapter else None, lora_scale=scale,
+                          n_ctx=self.n_ctx, n_batch=min(n_batch, self.n_ctx), n_threads=self.threads,
+                          n_threads_batch=self.threads_batch, seed=self.seed, verbose=False)
+        except (ValueError, RuntimeError) as err:
+            if adapter and "LoRA" in str(err):
+                raise ModelError(f"adapter {adapter} does not fit model {path.name} (another base model, "
+                                 f"architecture or shape; train it on this model with tune.py).{_recent_log()}") from None
+            raise ModelError(f"llama.cpp could not load {path}: it is corrupt, truncated or of an "
+                             f"unsupported architecture.{_recent_log()}") from None
+        if adapter and not llama._lora_adapter:
+            # llama-cpp-python 0.3.36 tests the adapter pointer against None, so a NULL one (an adapter
+            # llama.cpp refused) passes silently and the base model runs alone. Catch it here.
+            reason = _recent_log()
+            llama.close()
+            raise ModelError(f"adapter {adapter} does not fit model {path.name} (made for another base model, "
+                             f"architecture or shape; train it on this model with tune.py).{reason}")
+        if not _LLAMAS:
+            atexit.register(_close_all)
+        _LLAMAS[load_key] = llama
+        return llama
+
+    def tokenize(self, text: str) -> list[int]:
+        """The prompt tokens exactly as a completion sees them (BOS included where the model wants it)."""
+        return self.llama.tokenize(text.encode("utf-8"), add_bos=True, special=True)
+
+    def _grammar(self, text: str):
+        """A LlamaGrammar for `text`, checked with llama.cpp's own parser (a bad one would crash it)."""
+        if text not in self._grammars:
+            import llama_cpp
+            from grammar import GrammarError
+            with _captured_stderr() as said:       # llama.cpp prints parse errors straight to fd 2
+                probe = llama_cpp.llama_sampler_init_grammar(self.llama._model.vocab, text.encode("utf-8"), b"root")
+            if not probe:
+                reason = said[0].split("\n\n")[0].strip() if said else ""
+                raise GrammarError(f"llama.cpp rejected the grammar ({reason or 'no reason given'}); rule names "
+                                   f"may hold only letters, digits and '-'. Grammar:\n{text[:2000]}")
+            llama_cpp.llama_sampler_free(probe)
+            if len(self._grammars) >= 256:
+                self._grammars.clear()
+            self._grammars[text] = llama_cpp.LlamaGrammar.from_string(text, verbose=False)
+        return self._grammars[text]
+
+    def _penalised_sampler(self, history: list[int], **kwargs):
+        """llama-cpp-python's sampler chain, with the prompt tokens fed to the penalty (as HF does)."""
+        import llama_cpp
+        from llama_cpp import _internals
+        llama = self.llama
+        last_n = llama.n_ctx() if self.penalty_last_n < 0 else self.penalty_last_n
+        chain = _internals.LlamaSampler()
+        penalties = llama_cpp.llama_sampler_init_penalties(llama.n_vocab(), last_n, kwargs["repeat_penalty"], 0.0, 0.0)
+        for token in history[-last_n:]:
+            llama_cpp.llama_sampler_accept(penalties, token)
+        llama_cpp.llama_sampler_chain_add(chain.sampler, penalties)
+        if kwargs.get("grammar") is not None:
+            chain.add_grammar(llama._model, kwargs["grammar"])
+        if kwargs["temp"] == 0.0:
+            chain.add_greedy()
+        else:
+            chain.add_top_k(kwargs["top_k"])
+            chain.add_top_p(kwargs["top_p"], 1)
+            chain.add_min_p(kwargs["min_p"], 1)
+            chain.add_temp(kwargs["temp"])
+            chain.add_dist(llama._seed)
+        return chain
+
+    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+        if max_tokens < 1:
+            raise LLMError(f"max_tokens must be >= 1, got {max_tokens}")
+        start = time.perf_counter()
+        key = self.key(prompt, max_tokens, stop, grammar)
+        tokens = self.tokenize(prompt)
+        if len(tokens) >= self.n_ctx:
+            raise PromptTooLong(len(tokens), self.n_ctx)
+        compiled = self._grammar(grammar) if grammar else None
+        llama = self.llama
+        if self.sampling["repeat_penalty"] != 1.0:
+            llama._init_sampler = functools.partial(self._penalised_sampler, tokens)
+        try:
+            out = llama.create_completion(
+                tokens, max_tokens=max_tokens, stop=list(stop), seed=self.seed, grammar=compiled,
+                temperature=self.sampling["temperature"], top_k=self.sampling["top_k"],
+                top_p=self.sampling["top_p"], min_p=self.sampling["min_p"],
+                repeat_penalty=self.sampling["repeat_penalty"])
+        finally:
+            llama.__dict__.pop("_init_sampler", None)
+        choice, usage = out["choices"][0], out["usage"]
+        return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
+                          time.perf_counter() - start, choice["finish_reason"] or "stop", key)
+
+    def close(self):
+        for load_key, llama in list(_LLAMAS.items()):
+            if llama is self.llama:
+                del _LLAMAS[load_key]
+                llama.close()
+
+
+# ----------------------------------------------------------------------------------------------------
+# transcripts
+
+# Each record is its own gzip member, so `zcat FILE` prints JSON lines. The member's FEXTRA field
+# (subfield "MT", as BGZF does with "BC") carries the member's size, a record type byte and the
+# 32-byte key: opening a store reads only headers, and a kill mid-write leaves a short last member
+# that the reader detects, reports and skips (the next write cuts it off first).
+_HEAD = struct.Struct("<4s4sBBH2sHIc32s")        # magic+flags, mtime, xfl, os, xlen, MT, sublen, size, type, key
+_SUBLEN = 4 + 1 + 32
+_FIXED = b"\x1f\x8b\x08\x04" + struct.pack("<H2sH", 4 + _SUBLEN, b"MT", _SUBLEN)
+
+
+def _member(kind: bytes, key: bytes, payload: bytes) -> bytes:
+    packer = zlib.compressobj(6, zlib.DEFLATED, -15)
+    body = packer.compress(payload) + packer.flush()
+    size = _HEAD.size + len(body) + 8
+    head = _HEAD.pack(b"\x1f\x8b\x08\x04", b"\0\0\0\0", 0, 255, 4 + _SUBLEN, b"MT", _SUBLEN, size, kind, key)
+    return head + body + struct.pack("<II", zlib.crc32(payload), len(payload) & 0xFFFFFFFF)
+
+
+class TranscriptStore:
+    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key."""
+
+    def __init__(self, path: str | os.PathLike, fsync: bool = False):
+        self.path, self.fsync = Path(path), fsync
+        self._index: dict[bytes, tuple[int, int]] = {}
+        self._identity_at: dict[bytes, tuple[int, int]] = {}
+        self._identities: dict[str, dict] = {}
+        self._end = 0                                  # end of the last whole member
+        self.torn_bytes = 0                            # size of a cut-off last record, if any
+        self._warned = False
+        self._scan()
+
+    def _scan(self) -> None:
+        if not self.path.exists():
+            return
+        with open(self.path, "rb") as handle:
+            size = os.fstat(handle.fileno()).st_size
+            offset = self._end
+            while offset < size:
+                handle.seek(offset)
+                raw = handle.read(_HEAD.size)
+                _, _, _, _, _, sub, sublen, length, kind, key = _HEAD.unpack(raw.ljust(_HEAD.size, b"\0"))
+                fixed = raw[:4] + raw[10:16]            # magic and flags, xlen, "MT", sublen
+                if fixed != _FIXED[:len(fixed)] or (len(raw) == _HEAD.size and length < _HEAD.size + 8):
+                    raise TranscriptError(f"{self.path}: byte {offset} does not start a transcript record "
+                                          "(not a kit transcript file, or corrupted)")
+                if len(raw) < _HEAD.size or offset + length > size:
+                    break
+                table = self._index if kind == b"c" else self._identity_at
+                table.setdefault(key, (offset, length))
+                offset += length
+            self._end = offset
+            self.torn_bytes = size - offset
+        if self.torn_bytes and not self._warned:
+            self._warned = True
+            warnings.warn(f"{self.path}: ignoring a cut-off last record ({self.torn_bytes} bytes at byte "
+                          f"{self._end}), left by an interrupted run; the next write removes it", stacklevel=3)
+
+    def _read(self, where: tuple[int, int]) -> dict:
+        offset, length = where
+        with open(self.path, "rb") as handle:
+            handle.seek(offset)
+            raw = handle.read(length)
+        try:
+            return json.loads(zlib.decompress(raw, 31).decode("utf-8"))
+        except (zlib.error, ValueError) as err:
+            raise TranscriptError(f"{self.path}: the record at byte {offset} is corrupt ({err})") from None
+
+    def __len__(self) -> int:
+        return len(self._index)
+
+    def __contains__(self, key: str) -> bool:
+        return bytes.fromhex(key) in self._index
+
+    def keys(self) -> list[str]:
+        return [key.hex() for key in self._index]
+
+    def get(self, key: str) -> dict | None:
+        """The record for `key`, or None (after looking for records other processes appended)."""
+        raw = bytes.fromhex(key)
+        if raw not in self._index:
+            self._scan()
+        return self._read(self._index[raw]) if raw in self._index else None
+
+    def identities(self) -> dict[str, dict]:
+        """identity id -> identity, for every backend that recorded into this file."""
+        for raw, where in self._identity_at.items():
+            if raw.hex() not in self._identities:
+                self._identities[raw.hex()] = self._read(where)["identity"]
+        return dict(self._identities)
+
+    def _append(self, kind: bytes, key: bytes, record: dict) -> None:
+        payload = canonical_json(record) + b"\n"
+        member = _member(kind, key, payload)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            _lock(fd)
+            self._scan()                               # records other processes added meanwhile
+            table = self._index if kind == b"c" else self._identity_at
+            if key in table:
+                return
+            if self.torn_bytes:
+                os.ftruncate(fd, self._end)
+                self.torn_bytes = 0
+            view = memoryview(member)
+            while view:
+                view = view[os.write(fd, view):]
+            if self.fsync:
+                os.fsync(fd)
+            table[key] = (self._end, len(member))
+            self._end += len(member)
+        finally:
+            os.close(fd)                               # closing releases the lock
+
+    def add_identity(self, identity: Mapping) -> str:
+        raw = hashlib.sha256(canonical_json(dict(identity))).digest()
+        if raw not in self._identity_at:
+            self._append(b"i", raw, {"type": "identity", "identity": dict(identity)})
+        return raw.hex()
+
+    def add(self, key: str, identity_id: str, prompt: str, max_tokens: int, stop: Sequence[str],
+            grammar: str | None, completion: Completion | None = None,
+            error: PromptTooLong | None = None) -> None:
+        """Record one completion, or the prompt-too-long error a call raised (a replay raises it
+        again); nothing happens when the key is already there."""
+        if key in self:
+            return
+        record = {"type": "completion", "key": key, "identity": identity_id, "prompt": prompt,
+                  "max_tokens": int(max_tokens), "stop": list(stop), "grammar": grammar}
+        if error is not None:
+            record["error"] = {"kind": "PromptTooLong", "tokens": error.tokens, "n_ctx": error.n_ctx,
+                               "message": str(error)}
+        else:
+            record.update(text=completion.text, tokens_in=completion.tokens_in, tokens_out=completion.tokens_out,
+                          seconds=completion.seconds, finish_reason=completion.finish_reason)
+        self._append(b"c", bytes.fromhex(key), record)
+
+
+def _lock(fd: int) -> None:
+    try:
+        import fcntl
+    except ImportError:                                # Windows: a single writer is assumed
+        return
+    fcntl.flock(fd, fcntl.LOCK_EX)
+
+
+class RecordingBackend(Backend):
+    """Passes every call to `inner` and records the completion (or its PromptTooLong) in `store`."""
+
+    def __init__(self, inner: Backend, store: TranscriptStore):
+        self.inner, self.store = inner, store
+        self._identity = inner.identity()
+        self._identity_id = store.add_identity(self._identity)
+
+    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+        try:
+            completion = self.inner.complete(prompt, max_tokens, stop, grammar)
+        except PromptTooLong as err:
+            self.store.add(self.key(prompt, max_tokens, stop, grammar), self._identity_id, prompt, max_tokens,
+                           stop, grammar, error=err)
+            raise
+        key = completion.key or self.key(prompt, max_tokens, stop, grammar)
+        self.store.add(key, self._identity_id, prompt, max_tokens, stop, grammar, completion)
+        return replace(completion, key=key)
+
+    def close(self):
+        self.inner.close()
+
+
+class ReplayBackend(Backend):
+    """Answers from recorded completions; a missing one is an error unless `fallback` answers it.
+
+    The identity (and so every key) is the fallback's when one is given, else `identity`, else the one
+    identity in the store that matches every field of `match` (all of them when `match` is empty).
+    """
+
+    def __init__(self, store: TranscriptStore, fallback: Backend | None = None, identity: Mapping | None = None,
+                 match: Mapping | None = None):
+        self.store, self.fallback = store, fallback
+        if fallback is not None:
+            identity = fallback.identity()
+        if identity is None:
+            identity = self._pick_identity(dict(match or {}))
+        self._identity = dict(identity)
+
+    def _pick_identity(self, match: dict) -> dict:
+        known = self.store.identities()
+        if not known:
+            raise TranscriptError(f"{self.store.path} holds no recorded completions (missing or empty file); "
+                                  "record some first (record=FILE) or pass live=SPEC to compute them")
+        for field in ("model", "adapter"):            # a path or an alias names the file it resolves to
+            if isinstance(match.get(field), (str, os.PathLike)):
+                value = str(match[field])
+                match[field] = fetch.MODELS[value].filename if value in fetch.MODELS else Path(value).name
+        fits = [ident for ident in known.values() if all(ident.get(k) == v for k, v in match.items())]
+        if len(fits) == 1:
+            return fits[0]
+        listing = "\n".join("  " + json.dumps(ident, sort_keys=True) for ident in known.values())
+        raise TranscriptError(f"{self.store.path}: {len(fits)} recorded backends match {match or 'no filter'}; "
+                              f"pass settings that pick exactly one (e.g. model=..., repeat_penalty=...). "
+                              f"Recorded:\n{listing}")
+
+    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+        key = self.key(prompt, max_tokens, stop, grammar)
+        record = self.store.get(key)
+        if record is not None and "error" in record:
+            error = record["error"]
+            raise PromptTooLong(error["tokens"], error["n_ctx"], error["message"])
+        if record is not None:
+            return Completion(record["text"], record["tokens_in"], record["tokens_out"], record["seconds"],
+                              record["finish_reason"], key)
+        if self.fallback is not None:
+            return replace(self.fallback.complete(prompt, max_tokens, stop, grammar), key=key)
+        first_line = prompt.strip().splitlines()[0][:80] if prompt.strip() else ""
+        raise TranscriptMissing(
+            f"{self.store.path} has no completion with key {key} (prompt of {len(prompt)} characters "
+            f"starting {first_line!r}, max_tokens={max_tokens}, {len(self.store)} records for "
+            f"{len(self.store.identities())} backend(s)): the run's prompts or settings differ from the "
+            "recorded ones. Re-record it, or pass live=SPEC (e.g. live=smollm2-135m) to compute and "
+            "record what is missing.")
+
+    def close(self):
+        if self.fallback is not None:
+            self.fallback.close()
+
+
+# ----------------------------------------------------------------------------------------------------
+# opening backends by name
+
+def __getattr__(name: str):
+    if name == "HTTPBackend":                          # it lives in llm_http.py (imported on demand)
+        from llm_http import HTTPBackend
+        return HTTPBackend
+    raise AttributeError(f"module 'llm' has no attribute {name!r}")
+
+
+def _construct(cls, *args, **settings):
+    accepted = [name for name in inspect.signature(cls).parameters][len(args):]
+    unknown = sorted(set(settings) - set(accepted))
+    if unknown:
+        raise LLMError(f"{cls.__name__} does not take {', '.join(unknown)}; it takes {', '.join(accepted)}")
+    return cls(*args, **settings)
+
+
+def open_backend(spec: str, **settings) -> Backend:
+    """A backend from a spec: a model alias or .gguf path, an http(s) URL, or `replay:FILE`.
+
+    `record=FILE` records every completion; with `replay:FILE`, `live=SPEC` answers and records the
+    calls the file lacks (other settings then go to that live backend), and without `live` the
+    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`).
+    """
+    record = settings.pop("record", None)
+    if spec.startswith("replay:"):
+        store = TranscriptStore(spec[len("replay:"):])
+        live = settings.pop("live", None)
+        if live:
+            backend = ReplayBackend(store, fallback=RecordingBackend(open_backend(live, **settings), store))
+        else:
+            backend = ReplayBackend(store, match=settings)
+    elif spec.startswith(("http://", "https://")):
+        from llm_http import HTTPBackend
+        backend = _construct(HTTPBackend, spec, **settings)
+    elif spec in fetch.MODELS or spec.endswith(".gguf") or Path(spec).is_file():
+        backend = _construct(LlamaBackend, spec, **settings)
+    else:
+        raise LLMError(f"unknown backend {spec!r}: use a model alias ({', '.join(sorted(fetch.MODELS))}), "
+                       "a .gguf path, an http(s):// URL or replay:FILE")
+    if record:
+        backend = RecordingBackend(backend, TranscriptStore(record))
+    return backend
+
+
+# ----------------------------------------------------------------------------------------------------
+# command line
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def _cmd_complete(args) -> int:
+    settings = dict(item.split("=", 1) for item in args.set)
+    settings = {name: _parse_value(value) for name, value in settings.items()}
+    prompt = sys.stdin.read() if args.prompt == "-" else args.prompt
+    grammar_text = Path(args.grammar).read_text() if args.grammar else None
+    try:
+        backend = open_backend(args.backend, **settings)
+        result = backend.complete(prompt, args.max_tokens, args.stop, grammar_text)
+    except LLMError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(result.text)
+    print(f"[{result.tokens_in} tokens in, {result.tokens_out} out, {result.seconds:.2f} s, "
+          f"{result.finish_reason}, key {result.key[:12] if result.key else None}]", file=sys.stderr)
+    return 0
+
+
+def _cmd_transcripts(args) -> int:
+    try:
+        store = TranscriptStore(args.file)
+        identities = store.identities()
+    except LLMError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.file}: {len(store)} completions, {len(identities)} backend(s)"
+          + (f", {store.torn_bytes} bytes of a cut-off last record" if store.torn_bytes else ""))
+    for ident_id, ident in sorted(identities.items()):
+        print(f"  {ident_id[:12]} {json.dumps(ident, sort_keys=True)}")
+    return 0
+
+
+def register(subparsers) -> None:
+    complete = subparsers.add_parser("complete", help="one completion from a backend (model, URL or replay)")
+    complete.add_argument("prompt", help="the prompt text, or - to read it from stdin")
+    complete.add_argument("--backend", default=fetch.DEFAULT_MODEL, help="alias, .gguf path, URL or replay:FILE")
+    complete.add_argument("--max-tokens", type=int, default=128)
+    complete.add_argument("--stop", action="append", default=[], help="a stop sequence (repeatable)")
+    complete.add_argument("--grammar", help="a GBNF file constraining the output")
+    complete.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                          help="a backend setting, e.g. repeat_penalty=1.1, record=t.jsonl.gz, live=smollm2-135m")
+    complete.set_defaults(run=_cmd_complete)
+    transcripts = subparsers.add_parser("transcripts", help="summarise a transcript file")
+    transcripts.add_argument("file")
+    transcripts.set_defaults(run=_cmd_transcripts)

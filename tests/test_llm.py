@@ -1,0 +1,464 @@
+"""Tests of llm.py: keys, the scripted backend, the transcript store (kill safety included), the
+llama.cpp backend on the real default model (adapters, penalty, grammar, errors), and the HTTP backend
+against a real llama_cpp.server plus a small stub server for the error paths it cannot produce."""
+from __future__ import annotations
+
+import gzip
+import http.server
+import json
+import signal
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+import urllib.request
+import warnings
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import fetch  # noqa: E402
+import gguf_lora  # noqa: E402
+import llm  # noqa: E402
+
+MODEL = fetch.MODELS[fetch.DEFAULT_MODEL]
+needs_model = pytest.mark.skipif(fetch.verify(MODEL) is not None, reason="default model missing: run `make model`")
+N_CTX = 2048
+
+PROMPT = textwrap.dedent("""\
+    from actions import walk <obj>, grab <obj>, switchon <obj>, open <obj>, close <obj>, putin <obj> <obj>, putback <obj> <obj>
+
+    # task: grab plate(id:333) in kitchencabinet(id:131)
+    def task():
+        walk('kitchencabinet(id:131)')
+        open('kitchencabinet(id:131)')
+        grab('plate(id:333)')
+        close('kitchencabinet(id:131)')
+
+    # task: grab milk(id:401) in fridge(id:140)
+    def task():
+    """)
+
+
+# ----------------------------------------------------------------------------------------------------
+# keys and the scripted backend
+
+def test_key_changes_with_every_part_and_is_stable():
+    ident = {"kind": "x", "model_sha256": "a", "seed": 0}
+    base = llm.transcript_key(ident, "p", 8, ("\n",), None)
+    assert base == llm.transcript_key(dict(reversed(list(ident.items()))), "p", 8, ["\n"], None)
+    variants = [({**ident, "seed": 1}, "p", 8, ("\n",), None), (ident, "q", 8, ("\n",), None),
+                (ident, "p", 9, ("\n",), None), (ident, "p", 8, (), None), (ident, "p", 8, ("\n",), "root ::= \"a\"")]
+    keys = {llm.transcript_key(*v) for v in variants}
+    assert len(keys) == len(variants) and base not in keys
+
+
+def test_scripted_backend_answers_records_and_cuts_at_stop():
+    backend = llm.ScriptedBackend({"a": "one two\n\nthree"}, default="none")
+    first = backend.complete("a", 16, stop=["\n\n"])
+    assert (first.text, first.finish_reason, first.tokens_out) == ("one two", "stop", 2)
+    assert backend.complete("b", 16).text == "none"
+    assert backend.calls == ["a", "b"]
+    assert first.key == backend.key("a", 16, ["\n\n"])
+    echo = llm.ScriptedBackend(lambda prompt: prompt.upper())
+    assert echo.complete("hi there", 4).text == "HI THERE"
+
+
+# ----------------------------------------------------------------------------------------------------
+# transcripts
+
+def _record_some(path: Path, n: int, identity_seed: int = 0) -> list[llm.Completion]:
+    inner = llm.ScriptedBackend(lambda p: f"answer to {p} " * 3)
+    inner._identity = {"kind": "scripted", "seed": identity_seed}
+    recorder = llm.RecordingBackend(inner, llm.TranscriptStore(path))
+    return [recorder.complete(f"prompt {i}", 32, ["\n\n"]) for i in range(n)]
+
+
+def test_record_then_replay_gives_the_same_completions(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    recorded = _record_some(path, 20)
+    replay = llm.open_backend(f"replay:{path}")
+    assert [replay.complete(f"prompt {i}", 32, ["\n\n"]) for i in range(20)] == recorded
+    # it is also plain multi-member gzip JSONL
+    lines = [json.loads(line) for line in gzip.decompress(path.read_bytes()).splitlines()]
+    assert [line["type"] for line in lines] == ["identity"] + ["completion"] * 20
+    assert [line["text"] for line in lines[1:]] == [c.text for c in recorded]
+
+
+def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    _record_some(path, 2)
+    replay = llm.open_backend(f"replay:{path}")
+    with pytest.raises(llm.TranscriptMissing, match="live=SPEC"):
+        replay.complete("prompt 2", 32, ["\n\n"])
+    with pytest.raises(llm.TranscriptMissing):                 # another max_tokens is another key
+        replay.complete("prompt 1", 33, ["\n\n"])
+    live = llm.ScriptedBackend(lambda p: "live " + p)
+    store = llm.TranscriptStore(path)
+    both = llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+    assert both.complete("new", 8).text == "live new"
+    assert live.calls == ["new"]
+    assert both.complete("new", 8).text == "live new" and live.calls == ["new"]   # now replayed
+    assert llm.TranscriptStore(path).get(both.key("new", 8))["text"] == "live new"
+
+
+def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
+    class Small(llm.ScriptedBackend):
+        def complete(self, prompt, max_tokens, stop=(), grammar=None):
+            if len(prompt) > 10:
+                raise llm.PromptTooLong(len(prompt), 10)
+            return super().complete(prompt, max_tokens, stop, grammar)
+
+    path = tmp_path / "t.jsonl.gz"
+    recorder = llm.RecordingBackend(Small(lambda p: "ok"), llm.TranscriptStore(path))
+    with pytest.raises(llm.PromptTooLong):
+        recorder.complete("a much too long prompt", 8)
+    assert recorder.complete("short", 8).text == "ok"
+    replay = llm.open_backend(f"replay:{path}")
+    with pytest.raises(llm.PromptTooLong, match="holds 10") as caught:
+        replay.complete("a much too long prompt", 8)
+    assert (caught.value.tokens, caught.value.n_ctx) == (22, 10)
+    assert replay.complete("short", 8).text == "ok"
+
+
+def test_replay_picks_among_recorded_backends(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    _record_some(path, 1, identity_seed=0)
+    _record_some(path, 1, identity_seed=1)
+    with pytest.raises(llm.TranscriptError, match="2 recorded backends match"):
+        llm.open_backend(f"replay:{path}")
+    assert llm.open_backend(f"replay:{path}", seed=1).identity() == {"kind": "scripted", "seed": 1}
+    with pytest.raises(llm.TranscriptError, match="no recorded completions"):
+        llm.open_backend(f"replay:{tmp_path / 'absent.jsonl.gz'}")
+
+
+def test_a_cut_at_any_byte_keeps_every_whole_record(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    recorded = _record_some(path, 3)
+    data = path.read_bytes()
+    whole = llm.TranscriptStore(path)
+    ends = sorted(offset + size for offset, size in whole._index.values())
+    for cut in range(ends[0] - 3, len(data)):                  # every byte of the last two records
+        path.write_bytes(data[:cut])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            store = llm.TranscriptStore(path)
+        kept = sum(end <= cut for end in ends)
+        assert len(store) == kept
+        assert bool(caught) == (cut not in ends)
+    path.write_bytes(data[:ends[1] + 7])                        # a torn third record ...
+    with pytest.warns(UserWarning, match="cut-off last record"):
+        store = llm.TranscriptStore(path)
+    store.add("ab" * 32, "00" * 32, "p", 1, (), None, recorded[2])    # ... is cut off before appending
+    reread = llm.TranscriptStore(path)
+    assert reread.torn_bytes == 0 and len(reread) == 3
+    assert reread.get("ab" * 32)["text"] == recorded[2].text
+
+
+def test_a_killed_writer_leaves_a_readable_file(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    writer = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {str(ROOT)!r})
+        import llm
+        store = llm.TranscriptStore({str(path)!r})
+        backend = llm.RecordingBackend(llm.ScriptedBackend(lambda p: p * 200), store)
+        i = 0
+        while True:
+            backend.complete(f"prompt {{i}} ", 8); i += 1
+            if i == 50: print("ready", flush=True)
+        """)
+    proc = subprocess.Popen([sys.executable, "-c", writer], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.05)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        store = llm.TranscriptStore(path)
+    assert len(store) >= 50
+    for key in store.keys():
+        record = store.get(key)
+        assert record["text"] == record["prompt"] * 200
+
+
+def test_a_foreign_file_is_refused(tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    path.write_bytes(gzip.compress(b'{"a": 1}\n'))
+    with pytest.raises(llm.TranscriptError, match="not a kit transcript"):
+        llm.TranscriptStore(path)
+
+
+def test_open_backend_rejects_unknown_specs_and_settings():
+    with pytest.raises(llm.LLMError, match="unknown backend"):
+        llm.open_backend("no-such-model")
+    with pytest.raises(llm.LLMError, match="does not take colour"):
+        llm.open_backend("http://127.0.0.1:9/v1", model="m", colour="red")
+
+
+# ----------------------------------------------------------------------------------------------------
+# llama.cpp on the real model
+
+@pytest.fixture(scope="module")
+def backend():
+    if fetch.verify(MODEL) is not None:
+        pytest.skip("default model missing: run `make model`")
+    return llm.open_backend("smollm2-135m", n_ctx=N_CTX)
+
+
+@needs_model
+def test_identity_names_model_checksum_and_settings(backend):
+    ident = backend.identity()
+    assert ident["model"] == MODEL.filename and ident["model_sha256"] == MODEL.sha256
+    assert (ident["n_ctx"], ident["temperature"], ident["repeat_penalty"], ident["adapter"]) == (N_CTX, 0.0, 1.0, None)
+    assert llm.open_backend(str(MODEL.path), n_ctx=N_CTX).identity() == ident      # a path = the alias
+    assert llm.open_backend("smollm2-135m", n_ctx=N_CTX).llama is backend.llama    # one Llama per process
+
+
+@needs_model
+def test_greedy_completion_matches_bare_llama_and_ignores_call_order(backend):
+    first = backend.complete(PROMPT, 12)
+    bare = backend.llama.create_completion(PROMPT, max_tokens=12, temperature=0.0, seed=0)
+    assert first.text == bare["choices"][0]["text"]
+    assert first.tokens_in == bare["usage"]["prompt_tokens"] == len(backend.tokenize(PROMPT))
+    assert (first.tokens_out, first.finish_reason) == (12, "length")
+    backend.complete("An unrelated prompt about cats.", 6)
+    again = backend.complete(PROMPT, 12)
+    assert (again.text, again.key) == (first.text, first.key)
+    stopped = backend.complete(PROMPT, 24, stop=["("])
+    assert stopped.finish_reason == "stop" and "(" not in stopped.text and first.text.startswith(stopped.text)
+
+
+@needs_model
+def test_prompt_longer_than_the_context_is_a_clear_error(backend):
+    with pytest.raises(llm.PromptTooLong, match="context window holds 2048") as caught:
+        backend.complete("walk kitchen " * 2000, 8)
+    assert caught.value.tokens > N_CTX
+    assert backend.complete(PROMPT, 4).tokens_out == 4          # the backend still works
+
+
+@needs_model
+def test_repeat_penalty_covers_the_prompt_like_hugging_face(backend):
+    prompt_tokens = set(backend.tokenize(PROMPT))
+    plain = backend.tokenize(backend.complete(PROMPT, 1).text)[-1]
+    assert plain in prompt_tokens                               # the answer copies from the prompt
+    stock = backend.llama.create_completion(PROMPT, max_tokens=1, temperature=0.0, repeat_penalty=50.0)
+    assert backend.tokenize(stock["choices"][0]["text"])[-1] == plain    # llama-cpp-python: generated only
+    penalised = llm.open_backend("smollm2-135m", n_ctx=N_CTX, repeat_penalty=50.0)
+    assert penalised.llama is backend.llama
+    first = penalised.tokenize(penalised.complete(PROMPT, 1).text)[-1]
+    assert first not in prompt_tokens                           # the kit: prompt tokens are penalised too
+    assert penalised.identity()["repeat_penalty"] == 50.0 and penalised.key(PROMPT, 1) != backend.key(PROMPT, 1)
+    assert backend.tokenize(backend.complete(PROMPT, 1).text)[-1] == plain   # the shared Llama is unchanged
+
+
+@needs_model
+def test_grammar_constrains_and_a_bad_grammar_is_an_error_not_a_crash(backend):
+    import grammar
+    text = grammar.action_grammar([("fridge", 140), ("milk", 401)], verbs=["walk", "grab"])
+    out = backend.complete(PROMPT, 24, grammar=text)
+    lines = [line.strip() for line in out.text.splitlines() if line.strip()]
+    allowed = {f"{v}('{o}')" for v in ("walk", "grab") for o in ("fridge(id:140)", "milk(id:401)")}
+    assert lines and set(lines) <= allowed
+    with pytest.raises(grammar.GrammarError, match="expecting"):
+        backend.complete(PROMPT, 4, grammar='root ::= two_words\ntwo_words ::= "a"')
+    assert backend.complete(PROMPT, 4).tokens_out == 4
+
+
+@needs_model
+def test_missing_and_corrupt_models_are_clear_errors(tmp_path):
+    with pytest.raises(llm.ModelError, match="not found"):
+        llm.LlamaBackend(tmp_path / "absent.gguf")
+    (tmp_path / "text.gguf").write_text("not a model")
+    with pytest.raises(llm.ModelError, match="not a GGUF file"):
+        llm.LlamaBackend(tmp_path / "text.gguf")
+    with pytest.raises(llm.ModelError, match="expected 0000"):
+        llm.LlamaBackend(MODEL.path, expected_sha256="0" * 64)
+    truncated = tmp_path / "truncated.gguf"
+    with open(MODEL.path, "rb") as src:
+        truncated.write_bytes(src.read(3_000_000))
+    with pytest.raises(llm.ModelError, match="could not load"):
+        llm.LlamaBackend(truncated, n_ctx=256)
+
+
+@needs_model
+def test_adapters_apply_and_misfits_are_refused(backend, tmp_path):
+    layers = {f"blk.{i}.attn_q.weight": (576, 576) for i in range(30)}
+    zero = gguf_lora.write_lora(tmp_path / "zero.gguf", layers, value=0.0)
+    strong = gguf_lora.write_lora(tmp_path / "strong.gguf", layers, value=0.5)
+    base_text = backend.complete(PROMPT, 8).text
+    for path, same in ((zero, True), (strong, False)):
+        adapted = llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=path)
+        try:
+            ident = adapted.identity()
+            assert (ident["adapter"], ident["adapter_sha256"]) == (path.name, llm.file_sha256(path))
+            assert (adapted.complete(PROMPT, 8).text == base_text) is same
+        finally:
+            adapted.close()
+    misfits = {"incorrect shape": {"blk.0.attn_q.weight": (100, 576)}, "does not exist": {"blk.0.none.weight": (576, 576)}}
+    for said, layer in misfits.items():
+        with pytest.raises(llm.ModelError, match=f"does not fit(.|\\n)*{said}"):
+            llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "bad.gguf", layer))
+    with pytest.raises(llm.ModelError, match="arch mismatch"):
+        llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "q.gguf", layers, arch="qwen2"))
+
+
+@needs_model
+def test_recorded_llama_completions_replay_without_the_model(backend, tmp_path):
+    path = tmp_path / "t.jsonl.gz"
+    live = llm.RecordingBackend(backend, llm.TranscriptStore(path)).complete(PROMPT, 6, ["\n\n"])
+    replay = llm.open_backend(f"replay:{path}", model="smollm2-135m")
+    assert replay.identity() == backend.identity()
+    assert replay.complete(PROMPT, 6, ["\n\n"]) == live
+
+
+# ----------------------------------------------------------------------------------------------------
+# HTTP: a real llama_cpp.server, then a stub for the error paths
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def server_url():
+    if fetch.verify(MODEL) is not None:
+        pytest.skip("default model missing: run `make model`")
+    port = _free_port()
+    cmd = [sys.executable, "-m", "llama_cpp.server", "--model", str(MODEL.path), "--host", "127.0.0.1",
+           "--port", str(port), "--n_ctx", str(N_CTX), "--n_threads", "1", "--n_threads_batch", "1", "--verbose", "False"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    url = f"http://127.0.0.1:{port}/v1"
+    try:
+        deadline = time.monotonic() + 120
+        while True:
+            try:
+                urllib.request.urlopen(f"{url}/models", timeout=2).read()
+                break
+            except OSError:
+                if proc.poll() is not None or time.monotonic() > deadline:
+                    pytest.fail(f"llama_cpp.server did not start: {proc.stderr.read().decode()[-2000:]}")
+                time.sleep(0.3)
+        yield url
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+@needs_model
+def test_http_completions_match_the_local_backend(server_url, backend):
+    remote = llm.open_backend(server_url, repeat_penalty=1.0)
+    answer = remote.complete(PROMPT, 10)
+    local = backend.complete(PROMPT, 10)
+    assert (answer.text, answer.tokens_in, answer.tokens_out, answer.finish_reason) == \
+        (local.text, local.tokens_in, local.tokens_out, "length")
+    assert remote.identity()["kind"] == "openai-http" and answer.key == remote.key(PROMPT, 10)
+
+
+@needs_model
+def test_http_chat_sends_one_user_message(server_url):
+    chat = llm.open_backend(server_url, api="chat", repeat_penalty=1.0)
+    answer = chat.complete("Say hello.", 6)
+    assert answer.text.strip() and answer.tokens_out <= 6
+    assert answer.tokens_in > 4                      # the chat template wraps the message
+
+
+class _Stub(http.server.BaseHTTPRequestHandler):
+    script: list[tuple[int, dict]] = []              # (status, body) answers, in order
+    seen: list[dict] = []
+
+    def do_POST(self):
+        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
+        type(self).seen.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
+        status, answer = type(self).script.pop(0)
+        raw = json.dumps(answer).encode()
+        self.send_response(status)
+        if status == 429:
+            self.send_header("Retry-After", "0")
+        self.send_header("Content-Type", "application/json")
+        self.send_header("Content-Length", str(len(raw)))
+        self.end_headers()
+        self.wfile.write(raw)
+
+    def log_message(self, *args):
+        pass
+
+
+@pytest.fixture()
+def stub():
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Stub)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    _Stub.script, _Stub.seen = [], []
+    try:
+        yield f"http://127.0.0.1:{server.server_address[1]}"
+    finally:
+        server.shutdown()
+        server.server_close()
+
+
+OK = {"choices": [{"text": "walk", "finish_reason": "stop"}], "usage": {"prompt_tokens": 3, "completion_tokens": 1}}
+
+
+def _stub_backend(url, **settings):
+    backend = llm.HTTPBackend(url, model="m", backoff=0.001, **settings)
+    backend.sleep = lambda seconds: None
+    return backend
+
+
+def test_http_retries_429_and_5xx_then_answers(stub, monkeypatch):
+    monkeypatch.setenv("MLDT_TEST_KEY", "sk-test")
+    _Stub.script = [(429, {"error": "slow down"}), (503, {"error": "busy"}), (200, OK)]
+    answer = _stub_backend(stub, api_key_env="MLDT_TEST_KEY").complete("p", 4, stop=["\n"])
+    assert (answer.text, answer.tokens_in, answer.tokens_out) == ("walk", 3, 1)
+    assert len(_Stub.seen) == 3 and _Stub.seen[0]["path"] == "/v1/completions"
+    assert _Stub.seen[0]["auth"] == "Bearer sk-test"
+    assert _Stub.seen[0]["body"] == {"model": "m", "prompt": "p", "max_tokens": 4, "stop": ["\n"],
+                                     "temperature": 0.0, "top_p": 1.0, "seed": 0}
+
+
+def test_http_chat_request_shape(stub):
+    _Stub.script = [(200, {"choices": [{"message": {"role": "assistant", "content": "walk"}, "finish_reason": "length"}],
+                           "usage": {"prompt_tokens": 9, "completion_tokens": 1}})]
+    answer = _stub_backend(stub, api="chat").complete("the prompt", 1)
+    assert (answer.text, answer.finish_reason, answer.tokens_in) == ("walk", "length", 9)
+    assert _Stub.seen[0]["path"] == "/v1/chat/completions"
+    assert _Stub.seen[0]["body"]["messages"] == [{"role": "user", "content": "the prompt"}]
+    assert "prompt" not in _Stub.seen[0]["body"] and _Stub.seen[0]["auth"] is None
+
+
+def test_http_gives_up_after_retries(stub):
+    _Stub.script = [(500, {"error": "down"})] * 3
+    with pytest.raises(llm.LLMError, match="kept failing \\(HTTP 500\\) after 3 tries"):
+        _stub_backend(stub, retries=2).complete("p", 4)
+
+
+@pytest.mark.parametrize("status, body, error, match", [
+    (401, {"error": "bad key"}, llm.LLMError, "authentication failed; the environment variable MLDT_NO_KEY is not set"),
+    (404, {"error": "no such model"}, llm.LLMError, "HTTP 404: check the server URL"),
+    (400, {"error": {"message": "This model's maximum context length is 4097 tokens"}}, llm.PromptTooLong, "does not fit"),
+    (400, {"error": "bad"}, llm.LLMError, "HTTP 400"),
+])
+def test_http_errors_are_clear_and_not_retried(stub, status, body, error, match):
+    _Stub.script = [(status, body)]
+    with pytest.raises(error, match=match):
+        _stub_backend(stub, api_key_env="MLDT_NO_KEY").complete("p", 4)
+    assert len(_Stub.seen) == 1
+
+
+def test_http_unreachable_server(stub):
+    url = f"http://127.0.0.1:{_free_port()}/v1"
+    with pytest.raises(llm.LLMError, match="could not reach .* after 2 tries"):
+        _stub_backend(url, retries=1, timeout=2).complete("p", 4)
