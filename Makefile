@@ -46,6 +46,18 @@ data: install
 bench: install model
 	@set -e; for script in bench/bench_*.py; do echo "== $$script"; $(PY) $$script; done
 
+# The [train] extra (torch 2.13.0 CPU, transformers, peft, gguf), only for fine-tuning.
+$(VENV)/.installed-train: pyproject.toml | $(PY)
+	$(PY) -m pip install --quiet -e '.[train]'
+	touch $@
+
+# Rebuild the corpora and the LoRA adapters from scratch (hours on 2 CPU cores; running
+# `$(PY) -m cli tune --method all` again resumes an interrupted training run).
+finetune: install $(VENV)/.installed-train model
+	rm -rf results/tune
+	$(PY) -m cli corpus --method all --teacher oracle
+	$(PY) -m cli tune --method all
+
 clean:
-	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp
+	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -11,7 +11,7 @@ import importlib
 import sys
 
 # evaluate.py also registers `report` and `reproduce` (from reproduce.py).
-COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "tune", "grade"]
+COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "corpus", "tune", "grade"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -567,17 +567,22 @@ def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: s
 def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos: int = 0,
                      grammar: bool = False, rules: str = "mldt", limit: int | None = None,
                      model: str | None = None, adapter: str | None = None, order: bool = True,
-                     progress: bool = True, load: Callable[[str], Sequence] | None = None) -> list[dict]:
-    """Load a test set (`load(dataset)`, default datagen's test split), make the planner and run it
-    (resumable) into `run_dir`."""
+                     progress: bool = True, load: Callable[[str], Sequence] | None = None,
+                     planner=None) -> list[dict]:
+    """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
+    the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`."""
     import mldt
     if load is None:
         import datagen
         load = datagen.load_tasks
     all_tasks = list(load(dataset))
     tasks = all_tasks[:limit]
-    planner = mldt.make_planner(method, demos=demos, grammar=grammar)
     settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter)
+    if planner is None:
+        planner = mldt.make_planner(method, demos=demos, grammar=grammar)
+    else:
+        import grade
+        settings["plugin"] = grade.plugin_identity(planner)   # changed student code: resume refused
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
                label=f"{dataset}/{method}")
@@ -596,7 +601,11 @@ def register(subparsers) -> None:
                               description="Plan every task of a test set, execute the plans, and write "
                               "one record per task to <run>/records.jsonl (resumable).")
     p.add_argument("--dataset", required=True, choices=DATASETS + ("all",))
-    p.add_argument("--method", required=True, choices=METHOD_NAMES)
+    which = p.add_mutually_exclusive_group(required=True)
+    which.add_argument("--method", choices=METHOD_NAMES)
+    which.add_argument("--planner", metavar="FILE.py:Class|module:Class",
+                       help="a planner plugin; this IMPORTS AND RUNS that code with your rights "
+                            "(see the README: run students' code in a throwaway container or account)")
     p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .gguf path (default %(default)s)")
     p.add_argument("--adapter", help="LoRA adapter (.gguf)")
     p.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (N)")
@@ -618,6 +627,15 @@ def cmd_eval(args) -> int:
         print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
         return 2
     datasets = DATASETS if args.dataset == "all" else (args.dataset,)
+    planner = None
+    if args.planner:
+        import grade
+        try:
+            planner = grade.load_planner(args.planner)
+        except grade.PlannerLoadError as err:
+            print(f"error: {err}", file=sys.stderr)
+            return 2
+        args.method = f"plugin-{planner.name}"
     name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
                     replay=bool(args.replay))
     try:
@@ -630,7 +648,8 @@ def cmd_eval(args) -> int:
                 run_dir = args.run_dir / dataset if args.dataset == "all" else args.run_dir
             records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
                                        grammar=args.grammar, rules=args.rules, limit=args.limit,
-                                       model=args.model, adapter=args.adapter, order=not args.no_order)
+                                       model=args.model, adapter=args.adapter, planner=planner,
+                                       order=not (args.no_order or args.planner))  # plugin code runs once
             everything += records
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
         if len(datasets) > 1:
