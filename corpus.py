@@ -25,13 +25,8 @@ from typing import Any, Callable, Sequence
 
 ROOT = Path(__file__).resolve().parent
 CORPUS_DIR = ROOT / "data" / "corpus"
-ADAPTERS_DIR = ROOT / "adapters"
-WORK_DIR = ROOT / "results" / "tune"
-BASE_CACHE = ROOT / "results" / "cache" / "hf-base"     # dequantized base models (see load_base)
 CORPUS_METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task")
 CORPUS_SCHEMA = 1
-ADAPTER_SCHEMA = 1
-DEFAULT_BASE = "smollm2-135m"
 
 
 class TuneError(Exception):
@@ -178,8 +173,6 @@ def build_corpus(method: str, teacher: str = "oracle", tasks: Sequence | None = 
     """Build `out_dir/{train,dev,manifest}.json` for one method; returns the manifest.
 
     `tasks` defaults to the training split (`datagen.load_tasks("train", "train")`)."""
-    import mldt
-
     if method not in CORPUS_METHODS:
         raise TuneError(f"unknown corpus method {method!r}; choose one of {', '.join(CORPUS_METHODS)}")
     if tasks is None:

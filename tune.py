@@ -35,19 +35,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-ROOT = Path(__file__).resolve().parent
-CORPUS_DIR = ROOT / "data" / "corpus"
+from corpus import (CORPUS_DIR, CORPUS_METHODS, ROOT, TuneError, _methods, corpus_checksum, dump_json,
+                    example_text, load_examples, select_tasks, sha256_file, write_atomic)
+
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"
 BASE_CACHE = ROOT / "results" / "cache" / "hf-base"     # dequantized base models (see load_base)
-CORPUS_METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task")
-CORPUS_SCHEMA = 1
 ADAPTER_SCHEMA = 1
 DEFAULT_BASE = "smollm2-135m"
-
-
-from corpus import (CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,  # noqa: E402
-                    example_text, load_examples, select_tasks, sha256_file, write_atomic)
 
 
 # ----------------------------------------------------------------------------- training setup
