@@ -2,7 +2,7 @@
 the default `repeat_penalty` of llm.LlamaBackend. Besides SR, it counts MLDT's calls answered exactly
 right when given the perfect upstream answers (where the penalty hurts copying names and ids).
 
-    .venv/bin/python bench/penalty_sweep.py [--tasks 6] [--call-tasks 20] [--methods embodied,mldt] [--demos 3]
+    .venv/bin/python bench/penalty_sweep.py [--tasks 6] [--call-tasks 20] [--methods embodied,react,mldt,mldt-goal,mldt-task] [--demos 3]
                                             [--dataset indistribution] [--model smollm2-135m]
 
 The paper decodes with Hugging Face's repetition_penalty=1.1, over the whole context; the 1.1 run
@@ -71,7 +71,7 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=6, help="tasks per method for SR")
     parser.add_argument("--call-tasks", type=int, default=20, help="tasks for the per-call accuracy")
-    parser.add_argument("--methods", default="embodied,mldt")
+    parser.add_argument("--methods", default="embodied,react,mldt,mldt-goal,mldt-task")
     parser.add_argument("--demos", type=int, default=3)
     parser.add_argument("--dataset", default="indistribution")
     parser.add_argument("--model", default="smollm2-135m")
