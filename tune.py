@@ -20,6 +20,7 @@ hyperparameters, losses, time, verification).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -175,12 +176,26 @@ def _base_sha256(base: str, path: Path) -> str:
     return fetch.MODELS[base].sha256 if base in fetch.MODELS else sha256_file(path)
 
 
-def _save_base(model, tokenizer, folder: Path) -> None:
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+@contextlib.contextmanager
+def staged_dir(final: Path, prefix: str):
+    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
+    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
     try:
-        from safetensors.torch import save_file
+        yield tmp
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
 
+
+def _save_base(model, tokenizer, folder: Path) -> None:
+    from safetensors.torch import save_file
+
+    with staged_dir(folder, prefix=f".{folder.name}.") as tmp:
         # transformers refuses save_pretrained on a model read from GGUF; the weights are plain
         # float32, so write them and the config directly (the tied output layer is the embedding).
         state = model.state_dict()
@@ -191,12 +206,6 @@ def _save_base(model, tokenizer, folder: Path) -> None:
         model.config.save_pretrained(str(tmp))
         tokenizer.save_pretrained(str(tmp))
         (tmp / "complete").write_text("")
-        if folder.exists():
-            shutil.rmtree(folder)
-        os.replace(tmp, folder)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
 
 
 def eos_ids(tokenizer) -> list[int]:
@@ -346,7 +355,6 @@ def evaluate_loss(peft_model, encoded: list, config: TrainConfig, pad_id: int,
 
 
 def _autocast(precision: str):
-    import contextlib
 
     import torch
 
@@ -489,21 +497,12 @@ def _save_checkpoint(peft_model, optimizer, work_dir: Path, step: int, tokens: i
     import torch
     from safetensors.torch import save_file
 
-    final = _checkpoint_dir(work_dir, step)
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".step-{step:06d}.", dir=final.parent))
-    try:
+    with staged_dir(_checkpoint_dir(work_dir, step), prefix=f".step-{step:06d}.") as tmp:
         save_file(lora_state(peft_model), str(tmp / "adapter.safetensors"))
         torch.save({"optimizer": optimizer.state_dict(), "rng": torch.get_rng_state()},
                    tmp / "optimizer.pt")
         (tmp / "state.json").write_text(dump_json({"step": step, "tokens": tokens,
                                                    "seconds": round(seconds, 2)}))
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
     for old in _checkpoints(work_dir)[:-config.keep_checkpoints]:
         shutil.rmtree(_checkpoint_dir(work_dir, old))
 
