@@ -12,7 +12,6 @@ give the same bytes). `tune.py` trains on these files.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import random
@@ -22,6 +21,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
+
+import fetch
 
 ROOT = Path(__file__).resolve().parent
 CORPUS_DIR = ROOT / "data" / "corpus"
@@ -35,12 +36,7 @@ class TuneError(Exception):
 
 # ----------------------------------------------------------------------------- files
 
-def sha256_file(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for chunk in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(chunk)
-    return digest.hexdigest()
+sha256_file = fetch.sha256_of   # one streaming file checksum for the whole kit
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:

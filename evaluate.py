@@ -35,6 +35,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+import fetch
+
 ROOT = Path(__file__).resolve().parent
 RUNS_DIR = ROOT / "results" / "runs"
 DATASETS = ("indistribution", "novelscenes", "noveltasks", "longtasks")
@@ -65,12 +67,7 @@ def sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
 
-def sha256_file(path: str | os.PathLike) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        for block in iter(lambda: handle.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+sha256_file = fetch.sha256_of   # one streaming file checksum for the whole kit
 
 
 def task_sha256(task) -> str:
