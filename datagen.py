@@ -21,15 +21,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import random
 import sys
-import tempfile
 from functools import lru_cache
 from pathlib import Path
 
+from fetch import write_atomic
 import sim
-from apartments import (CLASS_INFO, CONTAINER_LOCATIONS, HELDOUT_LAYOUTS, LAYOUT_NAMES,
+from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES,
                         LAYOUT_SEED, ROOMS, SURFACE_CLASSES, TRAINING_LAYOUTS, _layout_index,
                         _layout_json, build_layout, make_node)
 
@@ -492,18 +491,7 @@ def write_data(files: dict[str, bytes], root: Path = DATA_DIR) -> None:
     """Write every file atomically (temp file in the same folder, then os.replace), the
     manifest last."""
     for rel, data in sorted(files.items(), key=lambda item: (item[0] == "manifest.json", item[0])):
-        path = root / rel
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-        try:
-            with os.fdopen(fd, "wb") as out:
-                out.write(data)
-            os.chmod(tmp, 0o644)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-
+        write_atomic(root / rel, data)
 
 def compare_data(files: dict[str, bytes], root: Path = DATA_DIR) -> list[str]:
     """The generated files that differ from (or are missing in) `root`."""

@@ -21,12 +21,13 @@ import hashlib
 import io
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 from rapidfuzz import fuzz, process
+
+from fetch import write_atomic
 
 DEMO_DIR = Path(__file__).resolve().parent / "data" / "demos"
 POOLS = ("embodied", "react", "task", "task-action", "goal-action", "action")
@@ -115,17 +116,6 @@ def write_pool(path: str | os.PathLike, entries: Sequence[dict]) -> Path:
     """Write a pool atomically (temp file in the same folder, then os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = encode_pool(entries)
-    handle, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".partial")
-    try:
-        with os.fdopen(handle, "wb") as out:
-            out.write(data)
-            out.flush()
-            os.fsync(out.fileno())
-        os.chmod(temp, 0o644)             # mkstemp makes the file private; pools are shared data
-        os.replace(temp, path)
-    except BaseException:
-        Path(temp).unlink(missing_ok=True)
-        raise
+    write_atomic(path, encode_pool(entries))
     _load.cache_clear()
     return path

@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import fetch
+from fetch import write_atomic
 
 ROOT = Path(__file__).resolve().parent
 RUNS_DIR = ROOT / "results" / "runs"
@@ -81,20 +82,8 @@ def tasks_sha256(tasks: Sequence) -> str:
     return sha256_text(canonical_json([[t.task_id, task_sha256(t)] for t in tasks]))
 
 
-def write_text_atomic(path: str | os.PathLike, text: str) -> None:
-    """Write via a temp file in the same folder and os.replace, so no partial file is ever seen."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w", encoding="utf-8") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    os.replace(tmp, path)
-
-
 def write_json_atomic(path: str | os.PathLike, obj: Any) -> None:
-    write_text_atomic(path, json.dumps(obj, sort_keys=True, indent=2, ensure_ascii=False) + "\n")
+    write_atomic(path, json.dumps(obj, sort_keys=True, indent=2, ensure_ascii=False) + "\n")
 
 
 def kit_version() -> str:
@@ -208,7 +197,7 @@ def read_records(path: str | os.PathLike, repair: bool = False) -> list[dict]:
         print(f"note: {path} ended with a torn line ({len(tail)} bytes, a write cut short); "
               f"dropping it, that task will be run again", file=sys.stderr)
         if repair:
-            write_text_atomic(path, data[:good_bytes].decode("utf-8"))
+            write_atomic(path, data[:good_bytes])
     return records
 
 

@@ -64,6 +64,24 @@ def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
     return digest.hexdigest()
 
 
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
+    """Write `data` (str as UTF-8) through a fsynced temporary file in the same folder and
+    `os.replace`, so a reader sees the old file or the new one, never a partial one."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data.encode("utf-8") if isinstance(data, str) else data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.chmod(tmp, 0o644)            # mkstemp makes the file private; the kit's files are shared data
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
 def verify(model: ModelFile, path: Path | None = None) -> str | None:
     """Return None if the file at `path` is the model, else a sentence saying what is wrong."""
     path = path or model.path

@@ -40,6 +40,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Sequence
 
+from fetch import write_atomic
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
 
 
@@ -392,11 +393,6 @@ def leaderboard_html(rows: Sequence[dict], title: str) -> str:
 
 # ----------------------------------------------------------------------------- files and datasets
 
-def write_text_atomic(path: Path, text: str) -> None:
-    import evaluate
-    evaluate.write_text_atomic(path, text)
-
-
 def load_dataset(spec: str, split: str = "test") -> list:
     """Tasks of one dataset, a comma-separated list of them, or `all` (the four test sets)."""
     import datagen
@@ -437,14 +433,14 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
     reports = []
     for path in files:
         report = grade_file(path, tasks, method, rules, dataset, limits)
-        write_text_atomic(out / f"{path.stem}.grade.json", render_json(report))
-        write_text_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
+        write_atomic(out / f"{path.stem}.grade.json", render_json(report))
+        write_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
         reports.append(report)
     rows = leaderboard(reports)
     title = f"Leaderboard: {dataset}" + (f" ({method} outputs)" if method else "")
-    write_text_atomic(out / "leaderboard.md", leaderboard_markdown(rows, title))
-    write_text_atomic(out / "leaderboard.csv", leaderboard_csv(rows))
-    write_text_atomic(out / "leaderboard.html", leaderboard_html(rows, title))
+    write_atomic(out / "leaderboard.md", leaderboard_markdown(rows, title))
+    write_atomic(out / "leaderboard.csv", leaderboard_csv(rows))
+    write_atomic(out / "leaderboard.html", leaderboard_html(rows, title))
     return rows
 
 
@@ -587,8 +583,8 @@ def _cmd_grade(args) -> int:
     text_json, text_md = render_json(report), render_markdown(report)
     if args.out:
         stem = Path(report["submission"]).stem
-        write_text_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
-        write_text_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
+        write_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
+        write_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
     sys.stdout.write(text_json if args.json else text_md)
     return 0
 
@@ -600,7 +596,7 @@ def _cmd_export(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.out:
-        write_text_atomic(Path(args.out), text)
+        write_atomic(Path(args.out), text)
         print(f"{text.count(chr(10))} tasks written to {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)

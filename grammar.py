@@ -118,11 +118,11 @@ def action_grammar(objects: Sequence[tuple[str, int]], verbs: Sequence[str] = AC
     calls, rules = [], []
     if one:
         calls.append("single")
-        rules.append(f"single ::= verb \"('\" obj \"')\"")
+        rules.append("single ::= verb \"('\" obj \"')\"")
         rules.append(f"verb ::= {' | '.join(literal(v) for v in one)}")
     if two:
         calls.append("double")
-        rules.append(f"double ::= verbtwo \"('\" obj \"', '\" obj \"')\"")
+        rules.append("double ::= verbtwo \"('\" obj \"', '\" obj \"')\"")
         rules.append(f"verbtwo ::= {' | '.join(literal(v) for v in two)}")
     rules.append(f"obj ::= {alternatives(labels)}")
     return _document(calls, comments, rules)

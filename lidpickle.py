@@ -15,11 +15,10 @@ from __future__ import annotations
 
 import io
 import json
-import os
 import pickle
-import tempfile
 from pathlib import Path
 
+from fetch import write_atomic
 import sim
 
 SAFE_GLOBALS = {("builtins", "set"), ("builtins", "frozenset"), ("__builtin__", "set"),
@@ -95,15 +94,5 @@ def import_file(path: Path, out: Path | None = None, env_id: str = "1") -> tuple
         raise LidPickleError(f"--env-id must be a number or 'all', not {env_id!r}")
     records = convert(safe_load(path.read_bytes()), path.stem.lower(), env_id)
     out = Path(out) if out else path.with_suffix(".jsonl")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=out.parent, prefix=f".{out.name}.", suffix=".partial")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            for record in records:
-                handle.write(json.dumps(record, separators=(",", ":")) + "\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    write_atomic(out, "".join(json.dumps(record, separators=(",", ":")) + "\n" for record in records))
     return len(records), out

@@ -427,20 +427,20 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         ("fig8", figure8(cells), ONLY_A_FIGURE + " (The paper's Fig. 8.)"),
     ]
     for name, _, (header, rows), _ in tables:
-        evaluate.write_text_atomic(out_dir / f"{name}.md", markdown_table(header, rows))
-        evaluate.write_text_atomic(out_dir / f"{name}.csv", csv_table(header, rows))
+        evaluate.write_atomic(out_dir / f"{name}.md", markdown_table(header, rows))
+        evaluate.write_atomic(out_dir / f"{name}.csv", csv_table(header, rows))
     for name, svg, _ in figures:
-        evaluate.write_text_atomic(out_dir / f"{name}.svg", svg)
+        evaluate.write_atomic(out_dir / f"{name}.svg", svg)
     runs_header, runs_rows = run_summaries(cells)
-    evaluate.write_text_atomic(out_dir / "runs.md", markdown_table(runs_header, runs_rows))
-    evaluate.write_text_atomic(out_dir / "runs.csv", csv_table(runs_header, runs_rows))
+    evaluate.write_atomic(out_dir / "runs.md", markdown_table(runs_header, runs_rows))
+    evaluate.write_atomic(out_dir / "runs.csv", csv_table(runs_header, runs_rows))
     summary = {f"{k[0]} | {k[1]}": {"pooled": metrics(pooled(cells, k)),
                                     **{d: metrics(cells[k][d]["records"]) for d in DATASETS if d in cells[k]}}
                for k in ordered_keys(cells)}
     evaluate.write_json_atomic(out_dir / "metrics.json", _finite(summary))
     page = render_html(tables, figures, (runs_header, runs_rows), paper, spot_check)
     path = out_dir / "report.html"
-    evaluate.write_text_atomic(path, page)
+    evaluate.write_atomic(path, page)
     return path
 
 

@@ -1,25 +1,27 @@
 """The kit's main job: `mldt reproduce` (what `make reproduce` runs) and `mldt report`.
 
 1. **Rebuild** (no model): every shipped run, `data/transcripts/<run>/<dataset>.manifest.json`, is
-   replayed from its transcript (`data/transcripts/<model>.jsonl.gz`, named in the manifest's
+   replayed from its transcript (`data/transcripts/<model>[+<adapter>].jsonl.gz`, named in the manifest's
    `transcript`) through the same planner and executor into `results/runs/reproduce/<run>/<dataset>/`;
    the oracle rows are recomputed; the report is written to `results/report/`.
-2. **Spot check**: a few tasks per test set for MLDT and Embodied with the real default model. The
-   planner is fed the transcript's completions (so it follows the shipped run exactly), and every live
-   completion is compared byte for byte with the transcript's; the match rate is printed and reported.
+2. **Spot check**: a few tasks per test set for MLDT and Embodied (and fine-tuned MLDT where its
+   adapter ships) with the real default model. The planner is fed the transcript's completions (so it
+   follows the shipped run exactly), and every live completion is compared byte for byte with the
+   transcript's; the match rate is printed and reported.
 3. **Live** (`--live`, `make reproduce LIVE=1`): the whole shipped run again with the live model, one
    resumable run directory per dataset x method under `results/runs/live/`; `--ship` copies the
    finished runs' manifests and the transcript into `data/transcripts/`.
 
-The live plan (LIVE_PLAN) is the shipped run: the oracle, MLDT, Embodied and ReAct with N=3 retrieved
+The live plan is the shipped run. LIVE_PLAN: the oracle, MLDT, Embodied and ReAct with N=3 retrieved
 demos (the paper's MLDT-ft and Table-3 settings, here for a small local model), then the two MLDT
-ablations. What keeps it fast without changing an output (decoding is greedy, so a prompt has one
-answer): all runs of a model share one transcript store, and a call already in it (the same request
-made by another task, set or method: MLDT and MLDT-goal share most action-level calls) is answered
-from it instead of recomputed; within a run the tasks are ordered by their first prompt
-(evaluate.prompt_order), so consecutive prompts share their demos in the model's KV cache; the
-planners stop generation at the paper's cut markers; a resumed run replays the calls a killed task
-had already made.
+ablations; then `tuned_plan()`: every method fine-tuned, with its shipped adapter and no demos (the
+paper's main setting), each adapter with its own transcript store. What keeps it fast without changing
+an output (decoding is greedy, so a prompt has one answer): all runs of a model share one transcript
+store, and a call already in it (the same request made by another task, set or method: MLDT and
+MLDT-goal share most action-level calls) is answered from it instead of recomputed; within a run the tasks
+are ordered by their first prompt (evaluate.prompt_order), so consecutive prompts share their demos in
+the model's KV cache; the planners stop generation at the paper's cut markers; a resumed run replays the
+calls a killed task had already made.
 """
 from __future__ import annotations
 
@@ -37,7 +39,9 @@ from report import html_page  # noqa: F401  (grade.py's pages share the report's
 TRANSCRIPTS_DIR = evaluate.ROOT / "data" / "transcripts"
 REPRODUCE_DIR = RUNS_DIR / "reproduce"
 LIVE_DIR = RUNS_DIR / "live"
+ADAPTERS_DIR = evaluate.ROOT / "adapters"
 LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
+TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
 SPOT_METHODS = (("mldt", 3), ("embodied", 3))
 SPOT_CALLS = 2          # live calls per spot-checked task: keeps `make reproduce` to minutes on 2 cores
 
@@ -146,26 +150,32 @@ def oracle_runs(out_root: Path, progress: bool = True, load=None) -> list[Path]:
 
 
 def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, live=None,
-               transcripts: Path = TRANSCRIPTS_DIR, methods=SPOT_METHODS, progress: bool = True,
-               load=None, calls_per_task: int | None = SPOT_CALLS) -> dict:
-    """Rerun the first few tasks of each shipped MLDT and Embodied run of `model` live (`live`, or
-    the model opened once), the first `calls_per_task` model calls of each task, and compare every
-    live completion byte for byte with the transcript's."""
+               transcripts: Path = TRANSCRIPTS_DIR, methods: Sequence[tuple] | None = None,
+               progress: bool = True, load=None, calls_per_task: int | None = SPOT_CALLS) -> dict:
+    """Rerun the first few tasks of each shipped run named in `methods` (entries (method, demos) or
+    (method, demos, adapter); default SPOT_METHODS, MLDT and Embodied with demos, then fine-tuned
+    MLDT where its adapter ships) of `model` live (`live`, or each model and adapter opened once),
+    the first `calls_per_task` model calls of each task, and compare every live completion byte for
+    byte with the transcript's."""
     import mldt
     if load is None:
         import datagen
         load = datagen.load_tasks
+    if methods is None:
+        methods = SPOT_METHODS + tuple(entry for entry in tuned_plan(model) if entry[0] == "mldt")
     shipped = {(name, dataset): (manifest, path) for name, dataset, manifest, path in shipped_runs(transcripts)}
     totals = {"compared": 0, "matched": 0, "tasks": 0, "mismatches": [], "runs": []}
-    for method, demos in methods:
-        name = evaluate.run_name(method, model, None, demos, False, "mldt")
+    backends = {}
+    for method, demos, *rest in methods:
+        adapter = rest[0] if rest else None
+        name = evaluate.run_name(method, model, adapter, demos, False, "mldt")
         for dataset in DATASETS:
             if (name, dataset) not in shipped:
                 continue
             manifest, transcript = shipped[(name, dataset)]
-            if live is None:
-                live = evaluate.open_model(method, model)
-            checker = SpotCheck(live, replay_backend(transcript, manifest["backend"]), calls_per_task)
+            if adapter not in backends:
+                backends[adapter] = live or evaluate.open_model(method, model, adapter)
+            checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls_per_task)
             planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False))
             for task in list(load(dataset))[:tasks_per_dataset]:
                 checker.next_task()
@@ -183,23 +193,38 @@ def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, 
 
 # ----------------------------------------------------------------------------- live run
 
-def live_run(plan: Sequence[tuple[str, int]] = LIVE_PLAN, model: str = evaluate.DEFAULT_MODEL,
+def tuned_plan(model: str = evaluate.DEFAULT_MODEL, adapters: Path = ADAPTERS_DIR) -> tuple:
+    """The fine-tuned rows of the live plan: (method, 0 demos, adapter) for every method whose adapter
+    `adapters/<model>-<method>.gguf` (`mldt tune`) is there, in TUNED_METHODS order."""
+    stem = Path(model).name.removesuffix(".gguf")
+    return tuple((method, 0, str(path)) for method in TUNED_METHODS
+                 if (path := adapters / f"{stem}-{method}.gguf").is_file())
+
+
+def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_MODEL,
              out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
              backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR) -> list[Path]:
-    """Run the live plan (resumable) with `backend` (default: `model`, opened once), recording every
-    completion in the model's one transcript store in `transcripts` (the shipped folder itself: the
-    store is committed as it grows, so a run resumed on a fresh clone answers every call made before
-    from it and goes on live where it stopped)."""
-    dirs, live = [], None
-    for method, demos in plan:
-        name = evaluate.run_name(method, model, None, demos, False, "mldt")
-        if method != "oracle" and live is None:
-            backend = backend or evaluate.open_model(method, model)
-            live = recording_backend(backend, transcripts / transcript_name(model))
+    """Run the live plan (resumable): entries (method, demos) or (method, demos, adapter); the default
+    is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the transcript store of its
+    model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
+    grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
+    where it stopped). `backend` stands in for every model (tests); by default each model and
+    adapter is opened once."""
+    plan = LIVE_PLAN + tuned_plan(model) if plan is None else plan
+    dirs, stores = [], {}
+    for method, demos, *rest in plan:
+        adapter = rest[0] if rest else None
+        name = evaluate.run_name(method, model, adapter, demos, False, "mldt")
+        live = None
+        if method != "oracle":
+            if adapter not in stores:
+                store = transcripts / transcript_name(model, adapter)
+                stores[adapter] = recording_backend(backend or evaluate.open_model(method, model, adapter), store)
+            live = stores[adapter]
         for dataset in DATASETS:
             run_dir = out_root / name / dataset
-            evaluate.evaluate_dataset(dataset, method, None if method == "oracle" else live, run_dir,
-                                      demos=demos, limit=limit, model=model, progress=progress, load=load)
+            evaluate.evaluate_dataset(dataset, method, live, run_dir, demos=demos, limit=limit, model=model,
+                                      adapter=adapter, progress=progress, load=load)
             dirs.append(run_dir)
     return dirs
 

@@ -37,7 +37,8 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from corpus import (CORPUS_DIR, CORPUS_METHODS, ROOT, TuneError, _methods, corpus_checksum, dump_json,
-                    example_text, load_examples, select_tasks, sha256_file, write_atomic)
+                    example_text, load_examples, select_tasks, sha256_file)
+from fetch import write_atomic
 
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"
@@ -53,17 +54,18 @@ class TrainConfig:
     """Hyperparameters. The paper (7-13B, 8 GPUs): r=64, alpha=128, dropout 0.05, lr 1e-4, 10 epochs,
     cosine, warmup 0.03, batch 32-128, max length 1200. Here (135M, 2 CPU cores) the defaults keep
     alpha/r = 2 but use r=8: a 135M model's projections are 576-1536 wide, so r=8 already adapts a
-    few percent of each, and the f16 adapter stays at 4.6 MB. Two epochs instead of ten, which the
-    CPU cannot afford on corpora of ~1-3 M tokens, so a higher lr (3e-4, common for LoRA on small
-    models) and batch 16 for more optimizer steps per epoch. max_len 2048 SmolLM2 tokens keeps the
-    long ReAct histories whole instead of truncating them as 1200 would. The corpora hold 1-2.5 M
-    tokens per epoch, which float32 on two cores (60-100 tok/s measured) cannot afford, so 300 of
-    the 1,800 training tasks per method: the same number of tasks for every method, as the paper."""
+    few percent of each, and the f16 adapter stays at 4.6 MB. The corpora hold 1-2.5 M tokens per
+    epoch, which float32 on one core (about 90 tok/s measured) cannot afford, so 300 of the 1,800
+    training tasks per method (the same number of tasks for every method, as the paper) and one
+    epoch instead of ten (0.2-0.6 M tokens, 40-120 min per adapter), with a higher lr (3e-4, common
+    for LoRA on small models) and batch 16 for more optimizer steps. The answers are short and
+    formulaic: on MLDT the train loss falls from 1.3 to 0.7 within the first 12 of 180 steps. max_len
+    2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would."""
     rank: int = 8
     alpha: float = 16.0
     dropout: float = 0.05
     lr: float = 3e-4
-    epochs: float = 2.0
+    epochs: float = 1.0
     batch_size: int = 4              # examples per forward pass
     grad_accum: int = 4              # forward passes per optimizer step (effective batch 16)
     warmup_ratio: float = 0.03

@@ -11,11 +11,9 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import platform
 import random
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -23,6 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+import fetch  # noqa: E402
 import sim  # noqa: E402
 from test_sim_world import make_goal, make_graph  # noqa: E402
 
@@ -104,15 +103,6 @@ def bench(tasks: int, repeat: int, seed: int) -> dict:
     return out
 
 
-def write_atomic(path: Path, data: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=True)
-        f.write("\n")
-    os.replace(tmp, path)
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=300)
@@ -127,7 +117,7 @@ def main(argv=None) -> int:
     figures["machine"] = platform.machine()
     figures["command"] = "python bench/bench_sim.py " + " ".join(
         f"--{k} {getattr(args, k)}" for k in ("tasks", "repeat", "seed"))
-    write_atomic(args.out, figures)
+    fetch.write_atomic(args.out, json.dumps(figures, indent=2, sort_keys=True) + "\n")
     for rules in ("mldt", "vh"):
         f = figures[rules]
         print(f"{rules:5s} rules: {f['actions_per_s']:,.0f} actions/s, {f['plans_per_s']:,.0f} plans/s "

@@ -15,9 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -25,6 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
+import fetch  # noqa: E402
 import evaluate  # noqa: E402
 import llm  # noqa: E402
 import mldt  # noqa: E402
@@ -100,11 +99,7 @@ def main(argv=None) -> int:
               "call_tasks": args.call_tasks,
               "max_tokens": MAX_TOKENS,
               "rows": rows, "calls": calls, "seconds": round(time.perf_counter() - started, 1)}
-    OUT.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.NamedTemporaryFile("w", dir=OUT.parent, delete=False, suffix=".tmp") as handle:
-        json.dump(result, handle, indent=2, sort_keys=True)
-        handle.write("\n")
-    os.replace(handle.name, OUT)
+    fetch.write_atomic(OUT, json.dumps(result, indent=2, sort_keys=True) + "\n")
     print("| method | repeat_penalty | SR | executable | GCR % |\n|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['method']} | {row['repeat_penalty']} | {row['successes']}/{row['tasks']} | "

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+import apartments
 import datagen
 import lidpickle
 import sim
@@ -125,7 +126,7 @@ def test_task_objects_follow_the_scene_conventions(records):
                 (r1, room), (r2, parent) = out[0], out[1]
                 assert r1 == "INSIDE" and classes[room] in datagen.ROOMS
                 assert (r2 == "ON" and parent in classes) or (
-                    r2 == "INSIDE" and classes[parent] in datagen.CONTAINER_LOCATIONS)
+                    r2 == "INSIDE" and classes[parent] in apartments.CONTAINER_LOCATIONS)
                 assert ("CLOSE", parent) in out and [parent, "CLOSE", i] in record["edges"]
 
 
@@ -260,7 +261,7 @@ def test_write_and_compare_in_a_fresh_folder(tmp_path):
     files = shipped_files()
     datagen.write_data(files, tmp_path)
     assert datagen.compare_data(files, tmp_path) == []
-    assert not list(tmp_path.rglob("*.partial"))
+    assert not list(tmp_path.rglob(".*.tmp"))
     assert oct((tmp_path / "manifest.json").stat().st_mode & 0o777) == "0o644"
     victim = tmp_path / "tasks" / "noveltasks.jsonl"
     victim.write_bytes(victim.read_bytes()[:-10])

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 import pytest
 
@@ -120,3 +121,31 @@ def test_spot_check_compares_at_most_its_budget_per_task():
         check.next_task()
         assert [check.complete(p, 8).text for p in prompts] == [{"a": "x", "b": "y"}[p] for p in prompts]
     assert (check.compared, check.matched) == (2, 1) and live.calls == ["a", "b"]
+
+
+def test_tuned_plan_lists_the_shipped_adapters_in_method_order(tmp_path):
+    for name in ("smollm2-135m-react.gguf", "smollm2-135m-mldt-goal.gguf", "other-model-mldt.gguf",
+                 "smollm2-135m-mldt.json"):
+        (tmp_path / name).write_bytes(b"GGUF")
+    plan = reproduce.tuned_plan("smollm2-135m", tmp_path)
+    assert [(m, d, Path(a).name) for m, d, a in plan] == [
+        ("react", 0, "smollm2-135m-react.gguf"), ("mldt-goal", 0, "smollm2-135m-mldt-goal.gguf")]
+    assert reproduce.tuned_plan("smollm2-135m", tmp_path / "missing") == ()
+
+
+def test_a_fine_tuned_row_ships_in_its_own_transcript_and_replays(tmp_path):
+    live = reference_backend(load("indistribution"), broken={"t001"})
+    adapter = str(tmp_path / "smollm2-135m-embodied.gguf")
+    dirs = reproduce.live_run(plan=(("embodied", 0, adapter),), out_root=tmp_path / "live", backend=live,
+                              load=load, progress=False, transcripts=tmp_path / "transcripts")
+    assert dirs[0].parent.name == "embodied-smollm2-135m-smollm2-135m-embodied-n0"
+    files = reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    manifest = json.loads(files[0].read_text())
+    assert manifest["transcript"] == "smollm2-135m+smollm2-135m-embodied.jsonl.gz"
+    assert manifest["settings"]["adapter"] == "smollm2-135m-embodied.gguf"
+    assert not (tmp_path / "transcripts" / "smollm2-135m.jsonl.gz").exists()
+    replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
+    _, want = evaluate.load_run(dirs[0])
+    _, got = evaluate.load_run(replayed[0])
+    assert sorted(map(evaluate.comparable, got), key=str) == sorted(map(evaluate.comparable, want), key=str)
+    assert sum(r["success"] for r in got) == len(TASKS) - 1
