@@ -20,14 +20,6 @@ from test_mldt_prompts import apartment
 LLM_METHODS = [m for m in mldt.METHODS if m != "oracle"]
 
 
-def _data_ready() -> bool:
-    return all((datagen.DATA_DIR / "tasks" / f"{name}.jsonl").is_file()
-               for name in (*datagen.DATASETS, "train"))
-
-
-needs_data = pytest.mark.skipif(not _data_ready(), reason="data/ not generated yet (run `mldt data`)")
-
-
 def _task(objects, goal, task_id="t-0"):
     scene = apartment(objects)
     return sim.Task(task_id, "handmade", scene, goal, sim.min_steps(scene.to_graph(), goal), {})
@@ -136,7 +128,6 @@ def test_reference_answers_reach_the_goal_on_a_handmade_task(method):
     assert result.plan == sim.oracle_plan(_two_target_task().scene, _two_target_task().goal)
 
 
-@needs_data
 @pytest.mark.parametrize("dataset", datagen.DATASETS)
 def test_reference_answers_reach_100_percent_on_every_test_set(dataset):
     failures = []
@@ -150,7 +141,6 @@ def test_reference_answers_reach_100_percent_on_every_test_set(dataset):
     assert failures == []
 
 
-@needs_data
 def test_reference_answers_with_three_demos_reach_the_goal(tmp_path):
     train = datagen.load_tasks("train", "train")[:60]
     pools = mldt.build_demo_pools(train)
@@ -385,18 +375,14 @@ def test_pools_are_deterministic_deduplicated_and_written_atomically(tmp_path):
     assert embodied["content"].startswith("# key object location: ") and "(id:" not in embodied["match"]
 
 
-@needs_data
 def test_shipped_pools_are_what_the_training_split_renders():
     """data/demos/ is byte for byte what `mldt demos` builds from the training split today, so a
     change of rendering or of the training data that leaves the pools stale is caught."""
-    if not all(D.pool_path(name).is_file() for name in D.POOLS):
-        pytest.skip("data/demos/ not built yet (run `mldt demos`)")
     pools = mldt.build_demo_pools(datagen.load_tasks("train", "train"))
     stale = [name for name in D.POOLS if D.pool_path(name).read_bytes() != D.encode_pool(pools[name])]
     assert stale == [], f"stale demo pools {stale}: rebuild them with `mldt demos`"
 
 
-@needs_data
 def test_demos_command_writes_every_pool(tmp_path):
     import argparse
     parser = argparse.ArgumentParser()

@@ -95,7 +95,6 @@ def small_state(rank=2, n_layer=2, seed=0):
 
 
 def test_adapter_file_has_the_metadata_names_and_shapes_llama_cpp_checks(tmp_path):
-    pytest.importorskip("gguf")
     import lora_gguf
 
     shape = lora_gguf.LlamaShape(n_layer=2, n_head=2, n_head_kv=1)
@@ -129,7 +128,6 @@ def test_adapter_file_has_the_metadata_names_and_shapes_llama_cpp_checks(tmp_pat
 
 
 def test_export_is_deterministic(tmp_path):
-    pytest.importorskip("gguf")
     import lora_gguf
 
     shape = lora_gguf.LlamaShape(2, 2, 1)
@@ -148,7 +146,6 @@ def test_export_is_deterministic(tmp_path):
     (lambda s: s.clear(), "no LoRA weights"),
 ])
 def test_a_bad_state_is_refused_and_the_old_file_is_kept(tmp_path, break_state, message):
-    pytest.importorskip("gguf")
     import lora_gguf
 
     shape = lora_gguf.LlamaShape(2, 2, 1)
@@ -163,7 +160,6 @@ def test_a_bad_state_is_refused_and_the_old_file_is_kept(tmp_path, break_state, 
 
 
 def test_a_layer_beyond_the_base_model_is_refused(tmp_path):
-    pytest.importorskip("gguf")
     import lora_gguf
 
     with pytest.raises(lora_gguf.ExportError, match="has 1"):
@@ -262,14 +258,9 @@ def test_tune_without_a_corpus_says_how_to_build_one(tmp_path, capsys):
 # ----------------------------------------------------------------------------- the corpus
 
 def _corpus_parts():
-    try:
-        import llm
-        import mldt
-        import sim
-    except ImportError as err:
-        pytest.skip(f"the corpus needs {err.name}.py")
-    if not hasattr(mldt, "reference_outputs"):
-        pytest.skip("mldt.reference_outputs is not there yet")
+    import llm
+    import mldt
+    import sim
     return llm, mldt, sim
 
 

@@ -36,7 +36,6 @@ def base():
 def corpus(tmp_path_factory):
     """The oracle MLDT corpus (task and action levels) of three tiny kitchen tasks, 2 train and 1
     dev, alike enough (milks from the fridge to the table) that a few steps learn them well."""
-    pytest.importorskip("mldt")
     from test_evaluate import tiny_task
 
     out = tmp_path_factory.mktemp("corpus") / "mldt"
@@ -125,7 +124,6 @@ def test_resuming_with_other_settings_is_refused_by_name(base, corpus, trained):
 
 
 def test_the_exported_adapter_answers_in_llama_cpp_as_the_torch_model_does(base, corpus, trained, tmp_path):
-    pytest.importorskip("llm")
     import llm
 
     model, _ = trained
@@ -141,7 +139,6 @@ def test_the_exported_adapter_answers_in_llama_cpp_as_the_torch_model_does(base,
 
 
 def test_tune_method_writes_the_adapter_and_a_manifest_saying_where_it_came_from(base, corpus, tmp_path):
-    pytest.importorskip("llm")
     import lora_gguf
 
     config = tune.TrainConfig(**{**TINY.__dict__, "epochs": 0.5})
