@@ -280,6 +280,9 @@ def register(subparsers) -> None:
     p.add_argument("--spot-calls", type=int, default=SPOT_CALLS,
                    help="live model calls compared per spot-checked task (default %(default)s)")
     p.add_argument("--limit", type=int, help="with --live: only the first K tasks per set")
+    p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
+                   help="with --live: every row (default), only the oracle and the rows with N=3 demos "
+                        "(LIVE_PLAN), or only the fine-tuned rows (the shipped adapters, no demos)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts")
     p.add_argument("--out", type=Path, default=None, help="report folder (default results/report)")
     p.set_defaults(run=cmd_reproduce)
@@ -307,7 +310,11 @@ def cmd_reproduce(args) -> int:
             print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
             return 0
         if args.live:
-            dirs, check = live_run(limit=args.limit), None
+            plan = {"all": None, "demos": LIVE_PLAN, "tuned": tuned_plan()}[args.rows]
+            if plan == ():
+                raise RunError(f"no adapters in {ADAPTERS_DIR.relative_to(evaluate.ROOT)}: train them "
+                               f"(`make finetune`) or run the other rows (--rows demos)")
+            dirs, check = live_run(plan, limit=args.limit), None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
         else:
