@@ -11,6 +11,12 @@ counts, with the tokenizer only, how many first-prompt tokens must be prefilled 
 keeps the previous prompt: in task-id order versus evaluate.prompt_order (what the live run uses),
 and how many calls repeat an earlier request (answered from the shared transcript in the live run);
 those two go to results/bench/eval_requests.json (`--no-prefill` skips them).
+
+    .venv/bin/python bench/bench_eval.py --from-runs results/runs/live
+
+computes the same per-task figures, without the model, from the records of the live run (many more
+tasks than a bench run can afford), into results/bench/eval_live.json. There a call answered from
+the shared transcript costs no model time, so the figures are what the live run paid.
 """
 from __future__ import annotations
 
@@ -27,7 +33,36 @@ import evaluate  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench" / "eval.json"
 OUT_REQUESTS = evaluate.ROOT / "results" / "bench" / "eval_requests.json"
+OUT_LIVE = evaluate.ROOT / "results" / "bench" / "eval_live.json"
 SCRATCH = evaluate.ROOT / "results" / "tmp" / "bench"
+
+
+def dataset_row(records: list[dict], wall: float | None = None) -> dict:
+    """Per-task time of one dataset's records, split into model and kit, and what the model read and wrote."""
+    n = len(records)
+    task_s = sum(r["seconds"] for r in records)
+    model_s = task_s - sum(r["kit_seconds"] for r in records)
+    row = {"tasks": n, "seconds_per_task": task_s / n,
+           "model_seconds_per_task": model_s / n,
+           "kit_seconds_per_task": (task_s - model_s) / n,
+           "model_share": model_s / task_s if task_s else 0.0,
+           "calls_per_task": sum(r["calls"] for r in records) / n,
+           "tokens_in_per_task": sum(r["tokens_in"] for r in records) / n,
+           "tokens_out_per_task": sum(r["tokens_out"] for r in records) / n,
+           "sr": evaluate.metrics(records)["sr"],
+           "projected_seconds_per_100_tasks": 100 * task_s / n}
+    if wall is not None:
+        row.update(wall_seconds=wall, setup_seconds=wall - task_s)
+    return row
+
+
+def method_entry(rows: dict) -> dict:
+    total_task = sum(r["seconds_per_task"] * r["tasks"] for r in rows.values())
+    total_model = sum(r["model_seconds_per_task"] * r["tasks"] for r in rows.values())
+    count = sum(r["tasks"] for r in rows.values())
+    return {"datasets": rows, "seconds_per_task": total_task / count,
+            "model_share": total_model / total_task if total_task else 0.0,
+            "projected_hours_for_400_tasks": 400 * total_task / count / 3600}
 
 
 def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluate.DATASETS) -> dict:
@@ -40,29 +75,24 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
             records = evaluate.evaluate_dataset(
                 dataset, method, None if method == "oracle" else backend, SCRATCH / method / dataset,
                 demos=0 if method == "oracle" else demos, limit=tasks, model=model, progress=False)
-            wall = time.perf_counter() - started
-            n = len(records)
-            task_s = sum(r["seconds"] for r in records)
-            model_s = task_s - sum(r["kit_seconds"] for r in records)
-            rows[dataset] = {"tasks": n, "wall_seconds": wall, "seconds_per_task": task_s / n,
-                             "model_seconds_per_task": model_s / n,
-                             "kit_seconds_per_task": (task_s - model_s) / n,
-                             "model_share": model_s / task_s if task_s else 0.0,
-                             "setup_seconds": wall - task_s,
-                             "calls_per_task": sum(r["calls"] for r in records) / n,
-                             "tokens_in_per_task": sum(r["tokens_in"] for r in records) / n,
-                             "tokens_out_per_task": sum(r["tokens_out"] for r in records) / n,
-                             "sr": evaluate.metrics(records)["sr"],
-                             "projected_seconds_per_100_tasks": 100 * task_s / n}
-        total_task = sum(r["seconds_per_task"] * r["tasks"] for r in rows.values())
-        total_model = sum(r["model_seconds_per_task"] * r["tasks"] for r in rows.values())
-        count = sum(r["tasks"] for r in rows.values())
-        results["methods"][method] = {
-            "datasets": rows, "seconds_per_task": total_task / count,
-            "model_share": total_model / total_task if total_task else 0.0,
-            "projected_hours_for_400_tasks": 400 * total_task / count / 3600}
+            rows[dataset] = dataset_row(records, time.perf_counter() - started)
+        results["methods"][method] = method_entry(rows)
     shutil.rmtree(SCRATCH, ignore_errors=True)
     return results
+
+
+def from_runs(root: Path) -> dict:
+    """The same figures from finished run directories (the live run's), one entry per run name. A
+    call the live run answered from the shared transcript (made earlier by another task, set or
+    method) costs no model time there, so these are what the live run paid, not a cold run's cost."""
+    grouped: dict = {}
+    for run_dir in evaluate.find_runs(root):
+        _, records = evaluate.load_run(run_dir)
+        if records:
+            grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = dataset_row(records)
+    return {"runs": str(root.relative_to(evaluate.ROOT)) if root.is_relative_to(evaluate.ROOT) else root.name,
+            "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+            "methods": {name: method_entry(rows) for name, rows in sorted(grouped.items())}}
 
 
 def shared_prefix(a: list[int], b: list[int]) -> int:
@@ -116,6 +146,17 @@ def duplicate_requests(demos: int) -> dict:
     return out
 
 
+def print_table(results: dict) -> None:
+    print(f"{'method':<34} {'dataset':<16} {'s/task':>8} {'model s':>8} {'kit s':>8} {'model %':>8} {'calls':>6} {'tok in':>7}")
+    for method, entry in results["methods"].items():
+        for dataset, row in entry["datasets"].items():
+            print(f"{method:<34} {dataset:<16} {row['seconds_per_task']:8.3f} {row['model_seconds_per_task']:8.3f} "
+                  f"{row['kit_seconds_per_task']:8.3f} {100 * row['model_share']:8.1f} {row['calls_per_task']:6.1f} "
+                  f"{row['tokens_in_per_task']:7.0f}")
+        print(f"{method:<34} {'(all, per task)':<16} {entry['seconds_per_task']:8.3f}   model share "
+              f"{100 * entry['model_share']:.1f} %, ~{entry['projected_hours_for_400_tasks']:.2f} h for 400 tasks")
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--tasks", type=int, default=1,
@@ -125,7 +166,16 @@ def main(argv=None) -> int:
     parser.add_argument("--model", default=evaluate.DEFAULT_MODEL)
     parser.add_argument("--datasets", nargs="+", default=list(evaluate.DATASETS), choices=evaluate.DATASETS)
     parser.add_argument("--no-prefill", action="store_true", help="skip the first-prompt prefill analysis")
+    parser.add_argument("--from-runs", type=Path, metavar="DIR",
+                        help="no model: the same figures from the run directories under DIR (e.g. "
+                             "results/runs/live), written to results/bench/eval_live.json")
     args = parser.parse_args(argv)
+    if args.from_runs:
+        results = from_runs(args.from_runs.resolve())
+        evaluate.write_json_atomic(OUT_LIVE, results)
+        print_table(results)
+        print(f"wrote {OUT_LIVE.relative_to(evaluate.ROOT)}")
+        return 0
     started = time.perf_counter()
     backend = evaluate.open_model("mldt", args.model)
     load_seconds = time.perf_counter() - started
@@ -140,14 +190,7 @@ def main(argv=None) -> int:
         results["duplicate_requests"] = duplicate_requests(args.demos)
         evaluate.write_json_atomic(OUT_REQUESTS, {k: results[k] for k in
                                                   ("model", "demos", "first_prompt_prefill", "duplicate_requests")})
-    print(f"{'method':<10} {'dataset':<16} {'s/task':>8} {'model s':>8} {'kit s':>8} {'model %':>8} {'calls':>6} {'tok in':>7}")
-    for method, entry in results["methods"].items():
-        for dataset, row in entry["datasets"].items():
-            print(f"{method:<10} {dataset:<16} {row['seconds_per_task']:8.3f} {row['model_seconds_per_task']:8.3f} "
-                  f"{row['kit_seconds_per_task']:8.3f} {100 * row['model_share']:8.1f} {row['calls_per_task']:6.1f} "
-                  f"{row['tokens_in_per_task']:7.0f}")
-        print(f"{method:<10} {'(all, per task)':<16} {entry['seconds_per_task']:8.3f}   model share "
-              f"{100 * entry['model_share']:.1f} %, ~{entry['projected_hours_for_400_tasks']:.2f} h for 400 tasks")
+    print_table(results)
     for name, row in results.get("first_prompt_prefill", {}).items():
         print(f"first-prompt prefill {name:<26} {row['prompt_tokens']:>7} tokens; with the previous prompt "
               f"cached: task-id order {100 * row['prefill_task_order'] / row['prompt_tokens']:.0f} %, "
