@@ -554,9 +554,11 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
                      grammar: bool = False, rules: str = "mldt", limit: int | None = None,
                      model: str | None = None, adapter: str | None = None, order: bool = True,
                      progress: bool = True, load: Callable[[str], Sequence] | None = None,
-                     planner=None) -> list[dict]:
+                     planner=None, stop_when_decided: bool = False) -> list[dict]:
     """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
-    the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`."""
+    the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`.
+    `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
+    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens."""
     import mldt
     if load is None:
         import datagen
@@ -565,7 +567,8 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
     tasks = all_tasks[:limit]
     settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter)
     if planner is None:
-        planner = mldt.make_planner(method, demos=demos, grammar=grammar)
+        options = {"stop_when_decided": rules} if stop_when_decided and method != "oracle" else {}
+        planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
     else:
         import grade
         settings["plugin"] = grade.plugin_identity(planner)   # changed student code: resume refused
@@ -598,6 +601,9 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, help="only the first K tasks (by task id); may grow on resume")
     p.add_argument("--grammar", action="store_true", help="grammar-constrained decoding")
     p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules")
+    p.add_argument("--stop-when-decided", action="store_true",
+                   help="stop generating once the executor's outcome is decided: the same SR, Exe, "
+                        "GCR and errors for a fraction of the calls and tokens (mldt.py)")
     p.add_argument("--run", dest="run_dir", type=Path,
                    help="run directory (with --dataset all: one subfolder per set)")
     p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
@@ -635,6 +641,7 @@ def cmd_eval(args) -> int:
             records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
                                        grammar=args.grammar, rules=args.rules, limit=args.limit,
                                        model=args.model, adapter=args.adapter, planner=planner,
+                                       stop_when_decided=args.stop_when_decided,
                                        order=not (args.no_order or args.planner))  # plugin code runs once
             everything += records
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")

@@ -70,6 +70,27 @@ class TranscriptError(LLMError):
 
 
 @dataclass(frozen=True)
+class Until:
+    """Stop generating once the text so far is enough: `check(text)` is asked at every newline the
+    model writes, and the first time it says True the completion ends there (the newline kept,
+    finish_reason "decided"). Decoding is greedy, so the text is exactly the start of the full
+    completion. `name` identifies the check and everything it depends on; it is part of the
+    transcript key, so a cut completion is never mistaken for a full one or for another cut."""
+    name: str
+    check: Callable[[str], bool]
+
+
+def cut_when_decided(text: str, until: "Until") -> str | None:
+    """The start of `text` up to the first newline after which `until.check` holds, else None."""
+    at = text.find("\n")
+    while at >= 0:
+        if until.check(text[:at + 1]):
+            return text[:at + 1]
+        at = text.find("\n", at + 1)
+    return None
+
+
+@dataclass(frozen=True)
 class Completion:
     text: str
     tokens_in: int
@@ -87,10 +108,13 @@ def canonical_json(value: Any) -> bytes:
 
 
 def transcript_key(identity: Mapping, prompt: str, max_tokens: int, stop: Sequence[str] = (),
-                   grammar: str | None = None) -> str:
-    """The sha256 naming one completion: backend identity, prompt and every request parameter."""
+                   grammar: str | None = None, until: Until | None = None) -> str:
+    """The sha256 naming one completion: backend identity, prompt and every request parameter
+    (`until` only when given, so the keys of full completions are what they always were)."""
     request = {"identity": dict(identity), "prompt": prompt, "max_tokens": int(max_tokens),
                "stop": list(stop), "grammar": grammar}
+    if until is not None:
+        request["until"] = until.name
     return hashlib.sha256(canonical_json(request)).hexdigest()
 
 
@@ -129,11 +153,12 @@ class Backend:
     def identity(self) -> dict:
         return json.loads(json.dumps(self._identity))      # a deep copy callers may keep
 
-    def key(self, prompt: str, max_tokens: int, stop: Sequence[str] = (), grammar: str | None = None) -> str:
-        return transcript_key(self._identity, prompt, max_tokens, stop, grammar)
+    def key(self, prompt: str, max_tokens: int, stop: Sequence[str] = (), grammar: str | None = None,
+            until: Until | None = None) -> str:
+        return transcript_key(self._identity, prompt, max_tokens, stop, grammar, until)
 
     def complete(self, prompt: str, max_tokens: int, stop: Sequence[str] = (),
-                 grammar: str | None = None) -> Completion:
+                 grammar: str | None = None, until: Until | None = None) -> Completion:
         raise NotImplementedError
 
     def close(self) -> None:
@@ -155,15 +180,17 @@ class ScriptedBackend(Backend):
         self._identity = {"kind": "scripted"}
         self.calls: list[str] = []
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         self.calls.append(prompt)
         if callable(self._answer):
             text = self._answer(prompt)
         else:
             text = self._answer.get(prompt, self._default)
-        text = _cut_at_stop(str(text), stop)
-        return Completion(text, len(prompt.split()), len(text.split()), 0.0, "stop",
-                          self.key(prompt, max_tokens, stop, grammar))
+        text, reason = _cut_at_stop(str(text), stop), "stop"
+        if until is not None and (cut := cut_when_decided(text, until)) is not None:
+            text, reason = cut, "decided"
+        return Completion(text, len(prompt.split()), len(text.split()), 0.0, reason,
+                          self.key(prompt, max_tokens, stop, grammar, until))
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -363,11 +390,11 @@ class LlamaBackend(Backend):
             chain.add_dist(llama._seed)
         return chain
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         if max_tokens < 1:
             raise LLMError(f"max_tokens must be >= 1, got {max_tokens}")
         start = time.perf_counter()
-        key = self.key(prompt, max_tokens, stop, grammar)
+        key = self.key(prompt, max_tokens, stop, grammar, until)
         tokens = self.tokenize(prompt)
         if len(tokens) >= self.n_ctx:
             raise PromptTooLong(len(tokens), self.n_ctx)
@@ -375,17 +402,42 @@ class LlamaBackend(Backend):
         llama = self.llama
         if self.sampling["repeat_penalty"] != 1.0:
             llama._init_sampler = functools.partial(self._penalised_sampler, tokens)
+        request = dict(max_tokens=max_tokens, stop=list(stop), seed=self.seed, grammar=compiled,
+                       temperature=self.sampling["temperature"], top_k=self.sampling["top_k"],
+                       top_p=self.sampling["top_p"], min_p=self.sampling["min_p"],
+                       repeat_penalty=self.sampling["repeat_penalty"])
         try:
-            out = llama.create_completion(
-                tokens, max_tokens=max_tokens, stop=list(stop), seed=self.seed, grammar=compiled,
-                temperature=self.sampling["temperature"], top_k=self.sampling["top_k"],
-                top_p=self.sampling["top_p"], min_p=self.sampling["min_p"],
-                repeat_penalty=self.sampling["repeat_penalty"])
+            if until is not None:
+                text, reason = self._stream_until(tokens, request, until)
+                done = len(self.llama.tokenize(text.encode("utf-8"), add_bos=False)) if text else 0
+                return Completion(text, len(tokens), done, time.perf_counter() - start, reason, key)
+            out = llama.create_completion(tokens, **request)
         finally:
             llama.__dict__.pop("_init_sampler", None)
         choice, usage = out["choices"][0], out["usage"]
         return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
                           time.perf_counter() - start, choice["finish_reason"] or "stop", key)
+
+    def _stream_until(self, tokens: list[int], request: dict, until: Until) -> tuple[str, str]:
+        """Stream the completion and stop at the first newline after which `until` holds. The
+        streamed pieces join to the text a plain call returns (llama-cpp-python holds back what
+        could begin a stop sequence), so the cut is the one `cut_when_decided` finds in it."""
+        stream = self.llama.create_completion(tokens, stream=True, **request)
+        text, reason, checked = "", "stop", 0
+        try:
+            for chunk in stream:
+                choice = chunk["choices"][0]
+                text += choice["text"]
+                reason = choice.get("finish_reason") or reason
+                at = text.find("\n", checked)
+                while at >= 0:
+                    if until.check(text[:at + 1]):
+                        return text[:at + 1], "decided"
+                    checked = at + 1
+                    at = text.find("\n", checked)
+        finally:
+            stream.close()
+        return text, reason
 
     def close(self):
         for load_key, llama in list(_LLAMAS.items()):
@@ -542,6 +594,14 @@ def _lock(fd: int) -> None:
     fcntl.flock(fd, fcntl.LOCK_EX)
 
 
+def _ask(backend: Backend, prompt, max_tokens, stop, grammar, until) -> Completion:
+    """`backend.complete`, passing `until` only when there is one (backends written before it existed
+    take four arguments)."""
+    if until is None:
+        return backend.complete(prompt, max_tokens, stop, grammar)
+    return backend.complete(prompt, max_tokens, stop, grammar, until=until)
+
+
 class RecordingBackend(Backend):
     """Passes every call to `inner` and records the completion (or its PromptTooLong) in `store`."""
 
@@ -550,14 +610,14 @@ class RecordingBackend(Backend):
         self._identity = inner.identity()
         self._identity_id = store.add_identity(self._identity)
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         try:
-            completion = self.inner.complete(prompt, max_tokens, stop, grammar)
+            completion = _ask(self.inner, prompt, max_tokens, stop, grammar, until)
         except PromptTooLong as err:
-            self.store.add(self.key(prompt, max_tokens, stop, grammar), self._identity_id, prompt, max_tokens,
-                           stop, grammar, error=err)
+            self.store.add(self.key(prompt, max_tokens, stop, grammar, until), self._identity_id, prompt,
+                           max_tokens, stop, grammar, error=err)
             raise
-        key = completion.key or self.key(prompt, max_tokens, stop, grammar)
+        key = completion.key or self.key(prompt, max_tokens, stop, grammar, until)
         self.store.add(key, self._identity_id, prompt, max_tokens, stop, grammar, completion)
         return replace(completion, key=key)
 
@@ -598,8 +658,8 @@ class ReplayBackend(Backend):
                               f"pass settings that pick exactly one (e.g. model=..., repeat_penalty=...). "
                               f"Recorded:\n{listing}")
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
-        key = self.key(prompt, max_tokens, stop, grammar)
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
+        key = self.key(prompt, max_tokens, stop, grammar, until)
         record = self.store.get(key)
         if record is not None and "error" in record:
             error = record["error"]
@@ -608,7 +668,7 @@ class ReplayBackend(Backend):
             return Completion(record["text"], record["tokens_in"], record["tokens_out"], record["seconds"],
                               record["finish_reason"], key)
         if self.fallback is not None:
-            return replace(self.fallback.complete(prompt, max_tokens, stop, grammar), key=key)
+            return replace(_ask(self.fallback, prompt, max_tokens, stop, grammar, until), key=key)
         first_line = prompt.strip().splitlines()[0][:80] if prompt.strip() else ""
         raise TranscriptMissing(
             f"{self.store.path} has no completion with key {key} (prompt of {len(prompt)} characters "

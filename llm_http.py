@@ -14,7 +14,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
-from llm import Backend, Completion, LLMError, PromptTooLong, canonical_json
+from llm import Backend, Completion, LLMError, PromptTooLong, canonical_json, cut_when_decided
 
 RETRY_STATUS = {429, 500, 502, 503, 504}
 
@@ -103,7 +103,9 @@ class HTTPBackend(Backend):
         except (KeyError, IndexError, TypeError):
             raise LLMError(f"{self.base}/models lists no model; pass model=NAME") from None
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
+        """One completion; `until` cuts the full answer afterwards (the server is not streamed), so
+        the text is the one a streaming backend stops at, though the time is not saved."""
         start = time.perf_counter()
         body = {"model": self.model, "max_tokens": int(max_tokens), **self.params}
         if stop:
@@ -122,6 +124,8 @@ class HTTPBackend(Backend):
             usage = answer.get("usage") or {}
         except (KeyError, IndexError, TypeError):
             raise LLMError(f"unexpected answer from {self.base}: {json.dumps(answer)[:500]}") from None
-        return Completion(text or "", int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0)),
-                          time.perf_counter() - start, choice.get("finish_reason") or "stop",
-                          self.key(prompt, max_tokens, stop, grammar))
+        text, reason = text or "", choice.get("finish_reason") or "stop"
+        if until is not None and (cut := cut_when_decided(text, until)) is not None:
+            text, reason = cut, "decided"
+        return Completion(text, int(usage.get("prompt_tokens", 0)), int(usage.get("completion_tokens", 0)),
+                          time.perf_counter() - start, reason, self.key(prompt, max_tokens, stop, grammar, until))

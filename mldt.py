@@ -14,7 +14,17 @@ builds the kit's own, one per paper mode:
 | `oracle`    | -              | the sim oracle's plan, no model (the upper bound) |
 
 Planning is open loop, as in the paper: every task-level call first (subgoal by subgoal), then one
-action-level call per subtask in order, and nothing is executed until the whole plan exists. Prompts
+action-level call per subtask in order, and nothing is executed until the whole plan exists.
+
+`stop_when_decided=RULES` (the live run's setting, off by default) saves the calls and tokens that
+cannot change the result. The executor stops a plan at its first failing step, at the step where
+the goal holds, or at MAX_EPISODE_LENGTH steps (sim.execute), so once the plan written so far ends
+in one of those, nothing after it is ever executed: a long answer (Embodied, ReAct, MLDT-task) is
+cut at the first newline after which its plan is decided (llm.Until), and no further call is made.
+MLDT then asks subgoal by subgoal (task level, then its subtasks' action calls), which yields the
+same calls in another order. Success, executability, the failing step and its error, and
+goal-condition recall are exactly those of the full answers (tests/test_mldt.py checks this); the
+raw texts are their beginnings, and the calls and tokens counted are the ones made. Prompts
 and parsing are `prompts.py`'s; demos (N=3 is the paper's MLDT-ft and GPT setting) come from the
 pools of `demos.py`, loaded only for the levels a method uses. `reference_outputs(task, method)` gives
 each call's prompt with the answer a perfect model would write (rendered from the sim oracle);
@@ -25,6 +35,8 @@ factory so that `make_planner` (and the command line) can build it by name.
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,6 +44,7 @@ from typing import Callable, Iterable, Mapping, Sequence
 
 import demos as demo_store
 import prompts as P
+import sim
 from prompts import parse_actions, parse_subtasks  # noqa: F401  (part of this module's contract)
 
 METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task", "oracle")
@@ -52,6 +65,10 @@ MAX_TOKENS = {"embodied": 4096, "react": 8192, "goal-action": 4096, "task": 4096
 # stopping generation there gives the same parsed plan and saves the decode time of the run-on.
 STOP = {"embodied": (P.GOAL_MARKER,), "react": (P.GOAL_MARKER,), "goal-action": (P.GOAL_MARKER,),
         "task": (P.GOAL_MARKER,), "action": (P.ACTION_MARKER,)}
+# Levels whose answers stop_when_decided cuts while they are written: the long ones. Action-level
+# answers are a few lines (capped at 256 tokens), so they are left whole and keep their transcript keys.
+CUT_LEVELS = ("embodied", "react", "goal-action")
+DECIDED_CHECK = "decided-v1"     # names the stop_when_decided rule in transcript keys
 # Which pool each level of each method retrieves demos from (the paper's files without `.json`).
 METHOD_POOLS = {"embodied": {"embodied": "embodied"}, "react": {"react": "react"},
                 "mldt-task": {"goal-action": "goal-action"},
@@ -76,7 +93,8 @@ class LLMPlanner:
     def __init__(self, method: str, demos: int = 0, grammar: bool = False,
                  max_tokens: int | Mapping[str, int] | None = None,
                  trailing_comma: bool = P.FULL_GOAL_TRAILING_COMMA,
-                 location_order: str = P.LOCATION_ORDER, demo_dir=None):
+                 location_order: str = P.LOCATION_ORDER, demo_dir=None,
+                 stop_when_decided: str | None = None):
         if method not in PAPER_MODES:
             raise ValueError(f"unknown method {method!r}; methods are {', '.join(METHODS)}")
         if not isinstance(demos, int) or demos < 0:
@@ -85,6 +103,10 @@ class LLMPlanner:
             raise ValueError(f"location order {location_order!r}: choose {', '.join(P.LOCATION_ORDERS)}")
         self.name, self.method, self.demos, self.grammar = method, method, demos, bool(grammar)
         self.trailing_comma, self.location_order, self.demo_dir = trailing_comma, location_order, demo_dir
+        if stop_when_decided is not None and stop_when_decided not in sim.RULE_SETS:
+            raise ValueError(f"stop_when_decided must name a rule set ({', '.join(sim.RULE_SETS)}), "
+                             f"not {stop_when_decided!r}")
+        self.stop_when_decided = stop_when_decided
         self.pools = METHOD_POOLS[method]
         caps = dict(MAX_TOKENS)
         if isinstance(max_tokens, int):
@@ -103,6 +125,8 @@ class LLMPlanner:
                "grammar": self.grammar, "max_tokens": dict(self.max_tokens),
                "stop": {level: list(STOP[level]) for level in self.pools},
                "full_goal_trailing_comma": self.trailing_comma, "location_order": self.location_order}
+        if self.stop_when_decided:
+            out["stop_when_decided"] = self.stop_when_decided
         if self.demos:
             out["demo_retrieval"] = {
                 "scorer": demo_store.SCORER, "tie_break": demo_store.TIE_BREAK,
@@ -114,10 +138,12 @@ class LLMPlanner:
     def plan(self, task, backend) -> PlanResult:
         grammars: dict[str, str | None] = {}
 
-        def respond(level, prompt, unit):
+        def respond(level, prompt, unit, until=None):
             if level not in grammars:
                 grammars[level] = self._grammar(level, task.scene) if self.grammar else None
             kwargs = {"grammar": grammars[level]} if grammars[level] else {}
+            if until is not None:
+                kwargs["until"] = until
             done = backend.complete(prompt, max_tokens=self.max_tokens[level], stop=STOP[level], **kwargs)
             return {"text": done.text, "tokens_in": done.tokens_in, "tokens_out": done.tokens_out,
                     "seconds": done.seconds, "finish_reason": done.finish_reason,
@@ -136,7 +162,7 @@ class LLMPlanner:
         with `answer` (= `text`) and `pool`."""
         reference = reference or Reference(task)
 
-        def respond(level, prompt, unit):
+        def respond(level, prompt, unit, until=None):
             return {"text": reference.answer(level, unit), "tokens_in": 0, "tokens_out": 0,
                     "seconds": 0.0, "finish_reason": "reference", "key": None}
 
@@ -148,13 +174,15 @@ class LLMPlanner:
     def _flow(self, task, respond) -> tuple[list[str], list[dict]]:
         scene, outputs = task.scene, []
         text = P.goal_text(scene, task.goal)
+        decided, until = self._decider(task)
+        plan: list[str] = []
 
         def ask(level, unit, header, body, marker, parse):
             pool = self.pools[level]
             query = P.match_task(unit) if level == "action" else P.match_goal(unit)
             shown = self._pool(pool).top(query, self.demos) if self.demos else []
             prompt = header + P.insert_demos(shown) + body
-            reply = respond(level, prompt, unit)
+            reply = respond(level, prompt, unit, until(level, marker, parse, plan))
             # The paper strips the answer, cuts it at the marker, then parses (llm_policy.py).
             kept, truncated = P.truncate(reply["text"].strip(), marker)
             parsed, dropped = parse(kept)
@@ -172,20 +200,57 @@ class LLMPlanner:
                        parse_actions)
 
         full = P.full_goal(text, self.trailing_comma)
-        plan: list[str] = []
         if self.method in ("embodied", "react"):
             plan += goal_call(self.method, P.action_header(), full, parse_actions)
         elif self.method == "mldt-task":
             for subgoal in P.split_goal(text):
+                if decided(plan):
+                    break
                 plan += goal_call("goal-action", P.action_header(), subgoal, parse_actions)
         else:
             units = P.split_goal(text) if self.method == "mldt" else [full]
-            subtasks: list[str] = []
-            for unit in units:
-                subtasks += goal_call("task", P.task_header(), unit, parse_subtasks)
-            for subtask in subtasks:
-                plan += action_call(subtask)
+            if self.stop_when_decided:      # subgoal by subgoal, so later task-level calls are saved too
+                for unit in units:
+                    if decided(plan):
+                        break
+                    for subtask in goal_call("task", P.task_header(), unit, parse_subtasks):
+                        if decided(plan):
+                            break
+                        plan += action_call(subtask)
+            else:
+                subtasks: list[str] = []
+                for unit in units:
+                    subtasks += goal_call("task", P.task_header(), unit, parse_subtasks)
+                for subtask in subtasks:
+                    plan += action_call(subtask)
         return plan, outputs
+
+    def _decider(self, task):
+        """decided(plan) and until(level, marker, parse, plan so far) for stop_when_decided: whether
+        the executor's outcome of a plan can no longer change, and the llm.Until that cuts an answer
+        of a CUT_LEVELS level there (None elsewhere and when the option is off)."""
+        rules = self.stop_when_decided
+        if not rules:
+            return (lambda plan: False), (lambda *_: None)
+
+        def decided(plan: list[str]) -> bool:
+            if len(plan) >= sim.MAX_EPISODE_LENGTH:
+                return True
+            execution = sim.execute(task.scene, plan, task.goal, rules=rules)
+            return not execution.executable or execution.success
+
+        def until(level, marker, parse, before):
+            if level not in CUT_LEVELS:
+                return None
+            import llm
+            before = list(before)
+            name = hashlib.sha256(json.dumps(
+                {"check": DECIDED_CHECK, "rules": rules, "level": level, "goal": task.goal,
+                 "graph": context, "plan": before}, sort_keys=True).encode("utf-8")).hexdigest()
+            return llm.Until(name, lambda text: decided(before + parse(P.truncate(text.strip(), marker)[0])[0]))
+
+        context = hashlib.sha256(json.dumps(task.scene.to_graph(), sort_keys=True).encode("utf-8")).hexdigest()
+        return decided, until
 
     def _pool(self, name: str):
         return demo_store.load_pool(name, self.demo_dir)

@@ -43,6 +43,7 @@ ADAPTERS_DIR = evaluate.ROOT / "adapters"
 LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
 TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
 SPOT_METHODS = (("mldt", 3), ("embodied", 3))
+STOP_WHEN_DECIDED = True   # the live run cuts what cannot change a score (mldt.py); its manifests say so
 SPOT_CALLS = 2          # live calls per spot-checked task: keeps `make reproduce` to minutes on 2 cores
 
 
@@ -90,11 +91,11 @@ class SpotCheck:
     def identity(self) -> dict:
         return self.replay.identity()
 
-    def complete(self, prompt, max_tokens, stop=(), grammar=None):
-        shipped = self.replay.complete(prompt, max_tokens, stop=stop, grammar=grammar)
+    def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
+        shipped = self.replay.complete(prompt, max_tokens, stop=stop, grammar=grammar, until=until)
         if self.budget is not None and self.in_task >= self.budget:
             return shipped                  # enough live calls for this task: follow the transcript
-        live = self.live.complete(prompt, max_tokens, stop=stop, grammar=grammar)
+        live = self.live.complete(prompt, max_tokens, stop=stop, grammar=grammar, until=until)
         self.compared, self.in_task = self.compared + 1, self.in_task + 1
         if live.text == shipped.text:
             self.matched += 1
@@ -135,7 +136,7 @@ def replay_shipped(out_root: Path = REPRODUCE_DIR, transcripts: Path = TRANSCRIP
             demos=settings.get("demos", 0), grammar=settings.get("grammar", False),
             rules=settings.get("rules", "mldt"), limit=settings.get("limit"),
             model=settings.get("model"), adapter=settings.get("adapter"), order=False, progress=progress,
-            load=load)
+            load=load, stop_when_decided=bool(manifest["planner"].get("stop_when_decided")))
         dirs.append(run_dir)
     return dirs
 
@@ -176,7 +177,9 @@ def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, 
             if adapter not in backends:
                 backends[adapter] = live or evaluate.open_model(method, model, adapter)
             checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls_per_task)
-            planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False))
+            cut = manifest["planner"].get("stop_when_decided")
+            planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False),
+                                        **({"stop_when_decided": cut} if cut else {}))
             for task in list(load(dataset))[:tasks_per_dataset]:
                 checker.next_task()
                 planner.plan(task, checker)
@@ -224,7 +227,8 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
         for dataset in DATASETS:
             run_dir = out_root / name / dataset
             evaluate.evaluate_dataset(dataset, method, live, run_dir, demos=demos, limit=limit, model=model,
-                                      adapter=adapter, progress=progress, load=load)
+                                      adapter=adapter, progress=progress, load=load,
+                                      stop_when_decided=STOP_WHEN_DECIDED)
             dirs.append(run_dir)
     return dirs
 

@@ -462,3 +462,36 @@ def test_http_unreachable_server(stub):
     url = f"http://127.0.0.1:{_free_port()}/v1"
     with pytest.raises(llm.LLMError, match="could not reach .* after 2 tries"):
         _stub_backend(url, retries=1, timeout=2).complete("p", 4)
+
+
+@needs_model
+def test_until_stops_a_real_generation_where_the_full_text_would_be_cut(backend):
+    prompt = "A shopping list, one item per line:\n- apples\n- bread\n"
+    full = backend.complete(prompt, 64)
+    assert full.text.count("\n") >= 3, full.text          # enough lines for a cut in the middle
+    until = llm.Until("third-line", lambda text: text.count("\n") >= 3)
+    cut = backend.complete(prompt, 64, until=until)
+    assert cut.text == llm.cut_when_decided(full.text, until) and cut.text.count("\n") == 3
+    assert cut.finish_reason == "decided" and 0 < cut.tokens_out < full.tokens_out
+    assert cut.key != full.key and cut.key == backend.key(prompt, 64, until=until)
+    # with a stop sequence that begins like a newline, the held-back text still cuts at the same place
+    stop = ["\n\n"]
+    assert backend.complete(prompt, 64, stop=stop, until=until).text == \
+        llm.cut_when_decided(backend.complete(prompt, 64, stop=stop).text, until)
+    never = backend.complete(prompt, 64, until=llm.Until("never", lambda text: False))
+    assert (never.text, never.finish_reason) == (full.text, full.finish_reason)
+
+
+def test_until_is_part_of_the_key_and_replays_from_a_transcript(tmp_path):
+    until = llm.Until("two-lines", lambda text: text.count("\n") >= 2)
+    scripted = llm.ScriptedBackend({"p": "a\nb\nc\nd\n"})
+    assert scripted.key("p", 8) == llm.transcript_key({"kind": "scripted"}, "p", 8)   # old keys unchanged
+    assert scripted.key("p", 8, until=until) != scripted.key("p", 8)
+    store = llm.TranscriptStore(tmp_path / "t.jsonl.gz")
+    recorded = llm.RecordingBackend(scripted, store).complete("p", 8, until=until)
+    assert (recorded.text, recorded.finish_reason) == ("a\nb\n", "decided")
+    replay = llm.ReplayBackend(llm.TranscriptStore(tmp_path / "t.jsonl.gz"), identity={"kind": "scripted"})
+    assert replay.complete("p", 8, until=until).text == "a\nb\n"
+    with pytest.raises(llm.TranscriptMissing):
+        replay.complete("p", 8)                          # the full answer was never recorded
+    assert llm.cut_when_decided("a\nb", until) is None   # a last line without newline is never judged

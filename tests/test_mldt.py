@@ -399,3 +399,65 @@ def test_a_training_task_the_oracle_cannot_plan_is_named():
     impossible = _task([(335, "plate", 132)], {"on_plate_143": 2}, "t-impossible")
     with pytest.raises(ValueError, match="t-impossible.*oracle"):
         mldt.build_demo_pools([impossible])
+
+
+# ----------------------------------------------------------------------------- stop_when_decided
+
+def _perturbed_backend(task, method, seed):
+    """Reference answers damaged as small models damage them (lines dropped, swapped, repeated,
+    ids changed, whole answers run on), seeded, so plans fail, succeed early and run past the goal."""
+    import random
+    rng = random.Random(seed)
+    answers = {}
+    for _, prompt, answer in mldt.reference_outputs(task, method):
+        lines = answer.split("\n")
+        for _ in range(rng.randrange(3)):
+            kind, at = rng.randrange(5), rng.randrange(len(lines))
+            if kind == 0 and len(lines) > 1:
+                del lines[at]
+            elif kind == 1:
+                other = rng.randrange(len(lines))
+                lines[at], lines[other] = lines[other], lines[at]
+            elif kind == 2:
+                lines.insert(at, lines[at])
+            elif kind == 3:
+                lines[at] = lines[at].replace("(id:", f"(id:{rng.randrange(10)}", 1)
+            else:
+                lines = lines + lines[:at + 1] * rng.randrange(1, 4)
+        answers[prompt] = "\n".join(lines) + ("\n" if rng.randrange(2) else "")
+    return llm.ScriptedBackend(answers)
+
+
+OUTCOME = ("executable", "success", "steps_run", "failed_step", "error_type", "message", "gcr", "goal_status")
+
+
+@pytest.mark.parametrize("rules", ["mldt", "vh"])
+@pytest.mark.parametrize("method", LLM_METHODS)
+def test_stopping_when_decided_keeps_every_score_and_saves_calls(method, rules):
+    full_calls = cut_calls = full_tokens = cut_tokens = decided = 0
+    for dataset in datagen.DATASETS:
+        for index, task in enumerate(datagen.load_tasks(dataset)[:6]):
+            for seed in range(3):
+                backend = _perturbed_backend(task, method, seed * 1000 + index)
+                full = mldt.make_planner(method).plan(task, backend)
+                cut = mldt.make_planner(method, stop_when_decided=rules).plan(task, backend)
+                want = sim.execute(task.scene, full.plan, task.goal, rules=rules)
+                got = sim.execute(task.scene, cut.plan, task.goal, rules=rules)
+                assert [getattr(got, f) for f in OUTCOME] == [getattr(want, f) for f in OUTCOME], \
+                    (task.task_id, seed)
+                assert cut.plan == full.plan[:len(cut.plan)]           # the start of the same plan
+                full_calls, cut_calls = full_calls + full.calls, cut_calls + cut.calls
+                full_tokens, cut_tokens = full_tokens + full.tokens_out, cut_tokens + cut.tokens_out
+                decided += sum(o["finish_reason"] == "decided" for o in cut.outputs)
+    assert cut_calls <= full_calls and cut_tokens < full_tokens
+    if method in ("embodied", "react", "mldt-task"):
+        assert decided > 0                                # long answers were cut while written
+    else:
+        assert cut_calls < full_calls                     # calls after a decided plan were not made
+
+
+def test_stop_when_decided_is_a_named_setting():
+    assert "stop_when_decided" not in mldt.make_planner("mldt").settings()    # old manifests still match
+    assert mldt.make_planner("react", stop_when_decided="vh").settings()["stop_when_decided"] == "vh"
+    with pytest.raises(ValueError, match="rule set"):
+        mldt.make_planner("mldt", stop_when_decided="unity")
