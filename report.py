@@ -358,7 +358,7 @@ def figure_pooled(cells: dict, paper: dict, table: str) -> str:
 
 def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
     header = ["method", "configuration", "dataset", "tasks", "run directory", "model sha256",
-              "adapter sha256", "rules", "kit", "commit", "created"]
+              "adapter sha256", "rules", "stops when decided", "kit", "commit", "created"]
     rows = []
     for key in ordered_keys(cells):
         for dataset in DATASETS:
@@ -373,7 +373,9 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
             rows.append([key[0], key[1], dataset, str(len(cell["records"])), where,
                          str(backend.get("model_sha256") or "-")[:12],
                          str(backend.get("adapter_sha256") or "-")[:12],
-                         man["settings"].get("rules", "mldt"), man.get("kit_version", "-"),
+                         man["settings"].get("rules", "mldt"),
+                         "yes" if man.get("planner", {}).get("stop_when_decided") else "no",
+                         man.get("kit_version", "-"),
                          str(man.get("git_commit") or "-")[:10], man.get("created", "-")])
     return header, rows
 
