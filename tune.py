@@ -75,7 +75,7 @@ class TrainConfig:
     precision: str = "auto"          # auto (bf16 where the CPU has bf16 units), bf16, fp32
     max_tasks: int | None = 300      # a seeded sample of whole training tasks (None: all 1,800)
     dev_tasks: int | None = 50       # dev loss over a seeded sample of dev tasks (None: all)
-    checkpoint_every: int = 50       # optimizer steps
+    checkpoint_every: int = 5        # optimizer steps (an Embodied or ReAct epoch is only ~19 steps)
     keep_checkpoints: int = 2
 
     def check(self) -> None:
@@ -462,10 +462,15 @@ def _encoded_digest(encoded: list) -> str:
     return digest.hexdigest()
 
 
+BOOKKEEPING = ("checkpoint_every", "keep_checkpoints")   # settings a resume may change: not the weights
+
+
 def _check_or_write_identity(work_dir: Path, identity: dict) -> None:
     path = work_dir / "config.json"
     if path.exists():
-        old = json.loads(path.read_text(encoding="utf-8"))
+        def weights_part(run: dict) -> dict:
+            return {**run, "config": {k: v for k, v in run["config"].items() if k not in BOOKKEEPING}}
+        old, identity = weights_part(json.loads(path.read_text(encoding="utf-8"))), weights_part(identity)
         if old != identity:
             differ = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
             if "config" in differ:

@@ -311,3 +311,13 @@ def test_tasks_the_teacher_fails_are_left_out_after_every_retry():
     ok = corpus.teacher_pairs(task, "embodied", "oracle")
     assert ok.success and ok.attempts == 1 and ok.pairs
     assert [answer for _, _, answer in ok.pairs] == [a.strip() for a in good.values()]
+
+
+def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_path):
+    import dataclasses
+    identity = lambda **change: {"config": dataclasses.asdict(tune.TrainConfig(**change)), "examples": 3,
+                                 "data_sha256": "ab", "total_steps": 9}
+    tune._check_or_write_identity(tmp_path, identity())
+    tune._check_or_write_identity(tmp_path, identity(checkpoint_every=1, keep_checkpoints=5))
+    with pytest.raises(tune.TuneError, match="config.lr"):
+        tune._check_or_write_identity(tmp_path, identity(lr=1e-3))
