@@ -40,8 +40,10 @@ SCRATCH = evaluate.ROOT / "results" / "tmp" / "bench"
 def dataset_row(records: list[dict], wall: float | None = None) -> dict:
     """Per-task time of one dataset's records, split into model and kit, and what the model read and wrote."""
     n = len(records)
-    task_s = sum(r["seconds"] for r in records)
-    model_s = task_s - sum(r["kit_seconds"] for r in records)
+    # llm_seconds: what each completion took when it was computed, also when a run answered it from
+    # a transcript (a resumed or rebuilt run), so the figures are the model's cost either way
+    model_s = sum(r["llm_seconds"] for r in records)
+    task_s = model_s + sum(r["kit_seconds"] for r in records)
     row = {"tasks": n, "seconds_per_task": task_s / n,
            "model_seconds_per_task": model_s / n,
            "kit_seconds_per_task": (task_s - model_s) / n,
