@@ -80,9 +80,10 @@ class Until:
     check: Callable[[str], bool]
 
 
-def cut_when_decided(text: str, until: "Until") -> str | None:
-    """The start of `text` up to the first newline after which `until.check` holds, else None."""
-    at = text.find("\n")
+def cut_when_decided(text: str, until: "Until", start: int = 0) -> str | None:
+    """The start of `text` up to the first newline (at or after `start`) after which `until.check`
+    holds, else None."""
+    at = text.find("\n", start)
     while at >= 0:
         if until.check(text[:at + 1]):
             return text[:at + 1]
@@ -429,12 +430,10 @@ class LlamaBackend(Backend):
                 choice = chunk["choices"][0]
                 text += choice["text"]
                 reason = choice.get("finish_reason") or reason
-                at = text.find("\n", checked)
-                while at >= 0:
-                    if until.check(text[:at + 1]):
-                        return text[:at + 1], "decided"
-                    checked = at + 1
-                    at = text.find("\n", checked)
+                cut = cut_when_decided(text, until, checked)
+                if cut is not None:
+                    return cut, "decided"
+                checked = text.rfind("\n") + 1
         finally:
             stream.close()
         return text, reason

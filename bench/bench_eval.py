@@ -15,8 +15,8 @@ those two go to results/bench/eval_requests.json (`--no-prefill` skips them).
     .venv/bin/python bench/bench_eval.py --from-runs results/runs/live
 
 computes the same per-task figures, without the model, from the records of the live run (many more
-tasks than a bench run can afford), into results/bench/eval_live.json. There a call answered from
-the shared transcript costs no model time, so the figures are what the live run paid.
+tasks than a bench run can afford), into results/bench/eval_live.json. Model time is each
+completion's time when it was computed, also for calls a run answered from the transcript.
 """
 from __future__ import annotations
 
@@ -84,9 +84,8 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
 
 
 def from_runs(root: Path) -> dict:
-    """The same figures from finished run directories (the live run's), one entry per run name. A
-    call the live run answered from the shared transcript (made earlier by another task, set or
-    method) costs no model time there, so these are what the live run paid, not a cold run's cost."""
+    """The same figures from the run directories under `root` (the live run's), one entry per run
+    name; model time as `dataset_row` counts it."""
     grouped: dict = {}
     for run_dir in evaluate.find_runs(root):
         _, records = evaluate.load_run(run_dir)

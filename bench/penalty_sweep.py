@@ -14,7 +14,6 @@ an interrupted run resumes. Writes results/bench/penalty_sweep.json (atomically)
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -23,7 +22,6 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
-import fetch  # noqa: E402
 import evaluate  # noqa: E402
 import llm  # noqa: E402
 import mldt  # noqa: E402
@@ -99,7 +97,7 @@ def main(argv=None) -> int:
               "call_tasks": args.call_tasks,
               "max_tokens": MAX_TOKENS,
               "rows": rows, "calls": calls, "seconds": round(time.perf_counter() - started, 1)}
-    fetch.write_atomic(OUT, json.dumps(result, indent=2, sort_keys=True) + "\n")
+    evaluate.write_json_atomic(OUT, result)
     print("| method | repeat_penalty | SR | executable | GCR % |\n|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['method']} | {row['repeat_penalty']} | {row['successes']}/{row['tasks']} | "
