@@ -55,12 +55,12 @@ class TrainConfig:
     cosine, warmup 0.03, batch 32-128, max length 1200. Here (135M, 2 CPU cores) the defaults keep
     alpha/r = 2 but use r=8: a 135M model's projections are 576-1536 wide, so r=8 already adapts a
     few percent of each, and the f16 adapter stays at 4.6 MB. The corpora hold 1-2.5 M tokens per
-    epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of the 1,800
-    training tasks per method (the same number of tasks for every method, as the paper) and one
-    epoch instead of ten (0.2-0.6 M tokens, 40-120 min per adapter), with a higher lr (3e-4, common
-    for LoRA on small models) and batch 16 for more optimizer steps. The answers are short and
-    formulaic: on MLDT the train loss fell from 1.3 to 0.63 by step 12 of 180 (the shipped adapter's
-    results/tune/mldt/loss.jsonl). max_len
+    epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of
+    the 1,800 training tasks per method (the same number of tasks for every method, as the paper)
+    and one epoch instead of ten (0.2-0.6 M tokens, 40-120 min per adapter), with a higher lr
+    (3e-4, common for LoRA on small models) and batch 16 for more optimizer steps. The answers are
+    short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by step 12 of 180
+    (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len
     2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would."""
     rank: int = 8
     alpha: float = 16.0
