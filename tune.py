@@ -78,6 +78,7 @@ class TrainConfig:
     dev_tasks: int | None = 50       # dev loss over a seeded sample of dev tasks (None: all)
     checkpoint_every: int = 5        # optimizer steps (an Embodied or ReAct epoch is only ~19 steps)
     keep_checkpoints: int = 2
+    pass_tokens: int | None = None   # memory cap: rows x padded length per forward pass (None: no cap)
 
     def check(self) -> None:
         problems = []
@@ -91,6 +92,8 @@ class TrainConfig:
             problems.append("lr and epochs must be positive")
         if self.batch_size < 1 or self.grad_accum < 1 or self.checkpoint_every < 1:
             problems.append("batch_size, grad_accum and checkpoint_every must be >= 1")
+        if self.pass_tokens is not None and self.pass_tokens < 1:
+            problems.append(f"pass_tokens must be >= 1 or unset (got {self.pass_tokens})")
         if self.max_len < 8:
             problems.append(f"max_len must be >= 8 (got {self.max_len})")
         if self.precision not in ("auto", "bf16", "fp32"):
@@ -287,6 +290,25 @@ def epoch_batches(lengths: Sequence[int], config: TrainConfig, epoch: int) -> li
     return batches
 
 
+def forward_passes(batch: list[int], lengths: Sequence[int], pass_tokens: int | None) -> list[list[int]]:
+    """The forward passes of one micro-batch: the whole batch, or, where `pass_tokens` is set, runs of
+    its rows whose padded size (rows x longest row) stays within it; a row longer than the cap goes
+    alone. The loss is summed over the passes and divided by the step's answer tokens either way, so
+    the objective and the batches are unchanged: only the dropout draws and float rounding differ.
+    Activation memory grows with the padded size (about 14 GB for 4 x 2,000 tokens in float32)."""
+    if pass_tokens is None:
+        return [batch]
+    passes, current = [], []
+    for index in batch:
+        width = max([lengths[i] for i in current] + [lengths[index]])
+        if current and (len(current) + 1) * width > pass_tokens:
+            passes.append(current)
+            current = []
+        current.append(index)
+    passes.append(current)
+    return passes
+
+
 def _collate(encoded: list[tuple[list[int], list[int]]], pad_id: int):
     import torch
 
@@ -419,7 +441,8 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
                 batches_of_epoch = {epoch: epoch_batches(lengths, config, epoch)}
             batches = batches_of_epoch[epoch]
             group = batches[index * config.grad_accum:(index + 1) * config.grad_accum]
-            micro = [_collate([encoded[i] for i in batch], pad_id) for batch in group]
+            micro = [_collate([encoded[i] for i in part], pad_id) for batch in group
+                     for part in forward_passes(batch, lengths, config.pass_tokens)]
             n_targets = sum(int((labels[:, 1:] != -100).sum()) for _, labels, _ in micro)
             lr = lr_at(step, total_steps, config)
             for group_ in optimizer.param_groups:
@@ -463,7 +486,9 @@ def _encoded_digest(encoded: list) -> str:
     return digest.hexdigest()
 
 
-BOOKKEEPING = ("checkpoint_every", "keep_checkpoints")   # settings a resume may change: not the weights
+# Settings a resume may change: they do not change what is optimized (pass_tokens only how the
+# micro-batches are split for memory), so a run that ran out of memory can go on with a lower cap.
+BOOKKEEPING = ("checkpoint_every", "keep_checkpoints", "pass_tokens")
 
 
 def _check_or_write_identity(work_dir: Path, identity: dict) -> None:
@@ -724,7 +749,7 @@ def cmd_tune(args) -> int:
                          batch_size=args.batch_size, grad_accum=args.grad_accum,
                          max_len=args.max_len, seed=args.seed, precision=args.precision,
                          max_tasks=args.max_tasks, dev_tasks=args.dev_tasks,
-                         checkpoint_every=args.checkpoint_every)
+                         checkpoint_every=args.checkpoint_every, pass_tokens=args.pass_tokens)
     try:
         config.check()
         for method in _methods(args.method):
@@ -743,6 +768,10 @@ def cmd_tune(args) -> int:
     return 0
 
 
+HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass, to fit less memory "
+                       "(e.g. 2048 on an 8 GB machine; the README gives measured peaks)"}
+
+
 def register(subparsers) -> None:
     tune = subparsers.add_parser(
         "tune", help="LoRA-tune the default model on a method's corpus and export a GGUF adapter",
@@ -759,9 +788,10 @@ def register(subparsers) -> None:
     tune.add_argument("--threads", type=int, default=2)
     tune.add_argument("--verify", type=int, default=8, help="dev examples to compare (0: skip)")
     for name in ("rank", "alpha", "lr", "epochs", "batch_size", "grad_accum", "max_len", "seed",
-                 "max_tasks", "dev_tasks", "checkpoint_every"):
+                 "max_tasks", "dev_tasks", "checkpoint_every", "pass_tokens"):
         value = getattr(defaults, name)
         kind = float if isinstance(value, float) else int
-        tune.add_argument("--" + name.replace("_", "-"), type=kind, default=value)
+        tune.add_argument("--" + name.replace("_", "-"), type=kind, default=value,
+                          help=HELP.get(name))
     tune.add_argument("--precision", default=defaults.precision, choices=["auto", "bf16", "fp32"])
     tune.set_defaults(run=cmd_tune)

@@ -223,7 +223,7 @@ def test_schedule_warms_up_then_decays_by_cosine_to_zero():
 
 @pytest.mark.parametrize("change, message", [
     ({"rank": 0}, "rank"), ({"dropout": 1.0}, "dropout"), ({"precision": "fp16"}, "precision"),
-    ({"max_len": 4}, "max_len"), ({"grad_accum": 0}, "grad_accum"),
+    ({"max_len": 4}, "max_len"), ({"grad_accum": 0}, "grad_accum"), ({"pass_tokens": 0}, "pass_tokens"),
 ])
 def test_bad_training_settings_are_named(change, message):
     with pytest.raises(tune.TuneError, match=message):
@@ -313,11 +313,24 @@ def test_tasks_the_teacher_fails_are_left_out_after_every_retry():
     assert [answer for _, _, answer in ok.pairs] == [a.strip() for a in good.values()]
 
 
+def test_a_capped_micro_batch_is_split_into_passes_within_the_cap_keeping_every_row():
+    lengths = [100, 300, 300, 900, 2500]
+    assert tune.forward_passes([0, 1, 2, 3], lengths, None) == [[0, 1, 2, 3]]
+    assert tune.forward_passes([0, 1, 2, 3], lengths, 1000) == [[0, 1, 2], [3]]
+    assert tune.forward_passes([0, 1, 2, 3], lengths, 600) == [[0, 1], [2], [3]]
+    assert tune.forward_passes([4, 0], lengths, 1000) == [[4], [0]]          # too long: alone
+    for cap in (1, 150, 700, 5000):
+        passes = tune.forward_passes([0, 1, 2, 3, 4], lengths, cap)
+        assert [i for part in passes for i in part] == [0, 1, 2, 3, 4]
+        assert all(len(p) == 1 or len(p) * max(lengths[i] for i in p) <= cap for p in passes)
+
+
 def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_path):
     import dataclasses
     identity = lambda **change: {"config": dataclasses.asdict(tune.TrainConfig(**change)), "examples": 3,
                                  "data_sha256": "ab", "total_steps": 9}
     tune._check_or_write_identity(tmp_path, identity())
     tune._check_or_write_identity(tmp_path, identity(checkpoint_every=1, keep_checkpoints=5))
+    tune._check_or_write_identity(tmp_path, identity(pass_tokens=2048))   # e.g. after running out of memory
     with pytest.raises(tune.TuneError, match="config.lr"):
         tune._check_or_write_identity(tmp_path, identity(lr=1e-3))

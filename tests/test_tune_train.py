@@ -7,6 +7,7 @@ tiny LoRA for a few steps on a corpus of three small tasks, so the module takes 
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 
 import pytest
@@ -113,6 +114,24 @@ def test_a_resumed_run_gives_the_same_weights_and_curve_as_one_that_never_stoppe
                           for e in tune.read_loss_log(work / "loss.jsonl")]
     assert curve(tmp_path / "a") == curve(tmp_path / "b") and len(curve(tmp_path / "b")) == 4
     assert len(list((tmp_path / "b" / "checkpoints").iterdir())) == config.keep_checkpoints
+
+
+def test_capping_the_forward_passes_keeps_the_objective(base, corpus, tmp_path):
+    """Without dropout, a run whose micro-batches are split into one-row passes has the same loss
+    curve, up to float rounding, and ends with nearly the same weights as one that is not split."""
+    examples = action_examples(corpus)[:4]
+    config = tune.TrainConfig(**{**TINY.__dict__, "dropout": 0.0, "epochs": 2.0})
+    runs = {}
+    for cap in (None, 1):
+        model = tune.apply_lora(fresh_copy(base)[0], dataclasses.replace(config, pass_tokens=cap))
+        tune.train(model, base[1], examples, [], dataclasses.replace(config, pass_tokens=cap),
+                   tmp_path / str(cap), threads=1, log=lambda _: None)
+        runs[cap] = (tune.lora_state(model), tune.read_loss_log(tmp_path / str(cap) / "loss.jsonl"))
+    (whole, whole_curve), (split, split_curve) = runs[None], runs[1]
+    # Adam magnifies rounding in near-zero gradients (measured: 2e-4 at most, on weights up to 0.05)
+    assert all(torch.allclose(whole[k], split[k], rtol=0, atol=1e-3) for k in whole)
+    assert [e["tokens"] for e in whole_curve] == [e["tokens"] for e in split_curve]
+    assert [e["loss"] for e in whole_curve] == pytest.approx([e["loss"] for e in split_curve], rel=1e-5)
 
 
 def test_resuming_with_other_settings_is_refused_by_name(base, corpus, trained):

@@ -1,0 +1,118 @@
+"""Peak memory of LoRA training, and how `--pass-tokens` lowers it.
+
+For each method's corpus (the examples `mldt tune` trains on: `max_tasks` tasks), takes the worst
+micro-batch, the `batch_size` longest examples that fit `max_len`, and runs one training
+micro-batch on it (forward, backward, optimizer step) in a fresh process per cap on the forward
+passes (`tune.forward_passes`): no cap, the default, then smaller ones. Each child reports its peak
+resident memory (ru_maxrss), so the figure is what `mldt tune` needs at most on that corpus, and the
+seconds the micro-batch took. The first row, without training, is the loaded model alone.
+
+    .venv/bin/python bench/bench_tune_memory.py [--methods react mldt] [--caps none 4096 2048 1024]
+
+Writes results/bench/tune_memory.json. Nothing here is a test: the figures depend on the machine.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import tune  # noqa: E402
+
+
+def worst_batch(tokenizer, method: str, config: tune.TrainConfig) -> list:
+    """The `batch_size` longest encoded training examples of the method's corpus that fit max_len."""
+    corpus_dir = tune.CORPUS_DIR / method
+    manifest = json.loads((corpus_dir / "manifest.json").read_text())
+    examples = tune.select_tasks(tune.load_examples(corpus_dir / "train.json"),
+                                 manifest["task_examples"]["train"], config.max_tasks, config.seed)
+    encoded = [item for item in (tune.encode_example(tokenizer, ex, config.max_len) for ex in examples)
+               if item is not None]
+    return sorted(encoded, key=lambda item: -len(item[0]))[:config.batch_size]
+
+
+def child(method: str, cap: int | None, train: bool) -> dict:
+    """One measurement, in its own process: the peak RSS of loading the base (and training once)."""
+    import torch
+
+    torch.set_num_threads(1)
+    config = tune.TrainConfig(pass_tokens=cap)
+    model, tokenizer = tune.load_base()
+    batch = worst_batch(tokenizer, method, config)
+    result = {"method": method, "pass_tokens": cap, "trained": train,
+              "rows": len(batch), "longest": len(batch[0][0])}
+    if train:
+        peft_model = tune.apply_lora(model, config)
+        optimizer = torch.optim.AdamW([p for p in peft_model.parameters() if p.requires_grad], lr=config.lr)
+        lengths = [len(ids) for ids, _ in batch]
+        passes = tune.forward_passes(list(range(len(batch))), lengths, cap)
+        pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
+        n_targets = sum(sum(1 for label in labels[1:] if label != -100) for _, labels in batch)
+        peft_model.train()
+        started = time.perf_counter()
+        for part in passes:
+            input_ids, labels, mask = tune._collate([batch[i] for i in part], pad)
+            (tune.answer_loss_sum(peft_model, input_ids, labels, mask) / n_targets).backward()
+        optimizer.step()
+        result.update(passes=len(passes), seconds=round(time.perf_counter() - started, 1))
+    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    return result
+
+
+def measure(method: str, cap: int | None, train: bool) -> dict:
+    command = [sys.executable, __file__, "--child", method, "none" if cap is None else str(cap),
+               "train" if train else "load"]
+    done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
+    if done.returncode != 0:     # e.g. killed for memory: say so and keep the other figures
+        tail = done.stderr.strip().splitlines()[-1:] or [f"exit status {done.returncode}"]
+        return {"method": method, "pass_tokens": cap, "trained": train, "error": tail[0]}
+    return json.loads(done.stdout.strip().splitlines()[-1])
+
+
+def parse_cap(text: str) -> int | None:
+    return None if text == "none" else int(text)
+
+
+def main(argv=None) -> int:
+    if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
+        method, cap, mode = sys.argv[2:5]
+        print(json.dumps(child(method, parse_cap(cap), mode == "train")))
+        return 0
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--methods", nargs="+", default=["react", "mldt"],
+                        help="corpora to measure (react has the longest examples)")
+    parser.add_argument("--caps", nargs="+", default=["none", "4096", "2048", "1024"])
+    parser.add_argument("--out", default=str(ROOT / "results" / "bench" / "tune_memory.json"))
+    args = parser.parse_args(argv)
+
+    rows = []
+    for method in args.methods:
+        if not (tune.CORPUS_DIR / method / "manifest.json").exists():
+            print(f"{method}: no corpus (mldt corpus --method {method}); skipped", file=sys.stderr)
+            continue
+        for cap, train in [(None, False)] + [(parse_cap(c), True) for c in args.caps]:
+            row = measure(method, cap, train)
+            rows.append(row)
+            print(json.dumps(row), flush=True)
+    out = Path(args.out)
+    config = tune.TrainConfig()
+    figures = {"benchmark": "bench_tune_memory", "threads": 1,
+               "config": {k: getattr(config, k) for k in ("batch_size", "max_len", "max_tasks", "precision")},
+               "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
+               "versions": tune.versions(), "rows": rows}
+    tune.write_atomic(out, tune.dump_json(figures))
+    print(f"wrote {out.relative_to(ROOT) if out.is_relative_to(ROOT) else out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
