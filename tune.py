@@ -102,7 +102,8 @@ class TrainConfig:
             raise TuneError("bad training settings: " + "; ".join(problems))
 
 
-def _require_train_extra():
+def require_train_extra() -> None:
+    """Raise TuneError saying how to install the [train] extra where it is missing."""
     try:
         import peft  # noqa: F401
         import torch  # noqa: F401
@@ -148,7 +149,7 @@ def load_base(base: str = DEFAULT_BASE, cache: bool = True):
     Reading a GGUF through transformers takes 15-60 s on two cores (most of it parsing the
     tokenizer), so the dequantized model and tokenizer are saved once under BASE_CACHE, keyed by the
     GGUF's sha256 and the transformers version, and read back from there in a few seconds."""
-    _require_train_extra()
+    require_train_extra()
     import torch
     import transformers
     from transformers import AutoModelForCausalLM, AutoTokenizer

@@ -87,6 +87,11 @@ def main(argv=None) -> int:
     parser.add_argument("--bf16", action="store_true", help="measure bf16 even without bf16 units")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench" / "tune.json"))
     args = parser.parse_args(argv)
+    try:
+        tune.require_train_extra()
+    except tune.TuneError as err:        # `make bench` goes on with the other benchmarks
+        print(f"bench_tune: skipped: {err}", file=sys.stderr)
+        return 0
 
     config = tune.TrainConfig()
     base = tune.load_base()

@@ -93,6 +93,11 @@ def main(argv=None) -> int:
     parser.add_argument("--caps", nargs="+", default=["none", "4096", "2048", "1024"])
     parser.add_argument("--out", default=str(ROOT / "results" / "bench" / "tune_memory.json"))
     args = parser.parse_args(argv)
+    try:
+        tune.require_train_extra()
+    except tune.TuneError as err:        # `make bench` goes on with the other benchmarks
+        print(f"bench_tune_memory: skipped: {err}", file=sys.stderr)
+        return 0
 
     rows = []
     for method in args.methods:
