@@ -2,10 +2,12 @@
 
 For each method's corpus (the examples `mldt tune` trains on: `max_tasks` tasks), takes the worst
 micro-batch, the `batch_size` longest examples that fit `max_len`, and runs one training
-micro-batch on it (forward, backward, optimizer step) in a fresh process per cap on the forward
-passes (`tune.forward_passes`): no cap, the default, then smaller ones. Each child reports its peak
-resident memory (ru_maxrss), so the figure is what `mldt tune` needs at most on that corpus, and the
-seconds the micro-batch took. The first row, without training, is the loaded model alone.
+micro-batch on it (forward, backward, optimizer step) in a fresh process per precision and cap on
+the forward passes (`tune.forward_passes`): no cap, the default, then smaller ones; float32, and
+bfloat16 autocast where the CPU has bf16 units (`mldt tune` picks it there). Each child reports
+its peak resident memory (ru_maxrss), so the figure is what `mldt tune` needs at most on that
+corpus, and the seconds the micro-batch took (comparable only within one run on a quiet machine).
+The first row, without training, is the loaded model alone.
 
     .venv/bin/python bench/bench_tune_memory.py [--methods react mldt] [--caps none 4096 2048 1024]
 
@@ -40,7 +42,7 @@ def worst_batch(tokenizer, method: str, config: tune.TrainConfig) -> list:
     return sorted(encoded, key=lambda item: -len(item[0]))[:config.batch_size]
 
 
-def child(method: str, cap: int | None, train: bool) -> dict:
+def child(method: str, cap: int | None, train: bool, precision: str) -> dict:
     """One measurement, in its own process: the peak RSS of loading the base (and training once)."""
     import torch
 
@@ -48,7 +50,7 @@ def child(method: str, cap: int | None, train: bool) -> dict:
     config = tune.TrainConfig(pass_tokens=cap)
     model, tokenizer = tune.load_base()
     batch = worst_batch(tokenizer, method, config)
-    result = {"method": method, "pass_tokens": cap, "trained": train,
+    result = {"method": method, "pass_tokens": cap, "trained": train, "precision": precision,
               "rows": len(batch), "longest": len(batch[0][0])}
     if train:
         peft_model = tune.apply_lora(model, config)
@@ -61,20 +63,23 @@ def child(method: str, cap: int | None, train: bool) -> dict:
         started = time.perf_counter()
         for part in passes:
             input_ids, labels, mask = tune._collate([batch[i] for i in part], pad)
-            (tune.answer_loss_sum(peft_model, input_ids, labels, mask) / n_targets).backward()
+            with tune._autocast(precision):
+                loss = tune.answer_loss_sum(peft_model, input_ids, labels, mask)
+            (loss / n_targets).backward()
         optimizer.step()
         result.update(passes=len(passes), seconds=round(time.perf_counter() - started, 1))
     result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
     return result
 
 
-def measure(method: str, cap: int | None, train: bool) -> dict:
+def measure(method: str, cap: int | None, train: bool, precision: str) -> dict:
     command = [sys.executable, __file__, "--child", method, "none" if cap is None else str(cap),
-               "train" if train else "load"]
+               "train" if train else "load", precision]
     done = subprocess.run(command, capture_output=True, text=True, cwd=ROOT)
     if done.returncode != 0:     # e.g. killed for memory: say so and keep the other figures
         tail = done.stderr.strip().splitlines()[-1:] or [f"exit status {done.returncode}"]
-        return {"method": method, "pass_tokens": cap, "trained": train, "error": tail[0]}
+        return {"method": method, "pass_tokens": cap, "trained": train, "precision": precision,
+                "error": tail[0]}
     return json.loads(done.stdout.strip().splitlines()[-1])
 
 
@@ -84,13 +89,15 @@ def parse_cap(text: str) -> int | None:
 
 def main(argv=None) -> int:
     if argv is None and len(sys.argv) > 1 and sys.argv[1] == "--child":
-        method, cap, mode = sys.argv[2:5]
-        print(json.dumps(child(method, parse_cap(cap), mode == "train")))
+        method, cap, mode, precision = sys.argv[2:6]
+        print(json.dumps(child(method, parse_cap(cap), mode == "train", precision)))
         return 0
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--methods", nargs="+", default=["react", "mldt"],
                         help="corpora to measure (react has the longest examples)")
     parser.add_argument("--caps", nargs="+", default=["none", "4096", "2048", "1024"])
+    parser.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=None,
+                        help="default: fp32, and bf16 where the CPU has bf16 units (as mldt tune picks)")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench" / "tune_memory.json"))
     args = parser.parse_args(argv)
     try:
@@ -99,18 +106,20 @@ def main(argv=None) -> int:
         print(f"bench_tune_memory: skipped: {err}", file=sys.stderr)
         return 0
 
+    precisions = args.precisions or ["fp32"] + (["bf16"] if tune.cpu_has_bf16() else [])
     rows = []
     for method in args.methods:
         if not (tune.CORPUS_DIR / method / "manifest.json").exists():
             print(f"{method}: no corpus (mldt corpus --method {method}); skipped", file=sys.stderr)
             continue
-        for cap, train in [(None, False)] + [(parse_cap(c), True) for c in args.caps]:
-            row = measure(method, cap, train)
+        runs = [(None, False, "fp32")] + [(parse_cap(c), True, p) for p in precisions for c in args.caps]
+        for cap, train, precision in runs:
+            row = measure(method, cap, train, precision)
             rows.append(row)
             print(json.dumps(row), flush=True)
     out = Path(args.out)
     config = tune.TrainConfig()
-    figures = {"benchmark": "bench_tune_memory", "threads": 1,
+    figures = {"benchmark": "bench_tune_memory", "threads": 1, "cpu_bf16": tune.cpu_has_bf16(),
                "config": {k: getattr(config, k) for k in ("batch_size", "max_len", "max_tasks", "precision")},
                "machine": {"processor": platform.processor() or platform.machine(), "cpus": os.cpu_count()},
                "versions": tune.versions(), "rows": rows}
