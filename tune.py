@@ -61,7 +61,9 @@ class TrainConfig:
     (3e-4, common for LoRA on small models) and batch 16 for more optimizer steps. The answers are
     short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by step 12 of 180
     (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len
-    2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would."""
+    2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would;
+    pass_tokens 2048 runs a batch of long examples as several forward passes, which is faster and
+    keeps a ReAct run under 8 GB (see forward_passes)."""
     rank: int = 8
     alpha: float = 16.0
     dropout: float = 0.05
@@ -78,7 +80,7 @@ class TrainConfig:
     dev_tasks: int | None = 50       # dev loss over a seeded sample of dev tasks (None: all)
     checkpoint_every: int = 5        # optimizer steps (an Embodied or ReAct epoch is only ~19 steps)
     keep_checkpoints: int = 2
-    pass_tokens: int | None = None   # memory cap: rows x padded length per forward pass (None: no cap)
+    pass_tokens: int | None = 2048   # rows x padded length per forward pass (None: the whole batch)
 
     def check(self) -> None:
         problems = []
@@ -296,7 +298,9 @@ def forward_passes(batch: list[int], lengths: Sequence[int], pass_tokens: int | 
     its rows whose padded size (rows x longest row) stays within it; a row longer than the cap goes
     alone. The loss is summed over the passes and divided by the step's answer tokens either way, so
     the objective and the batches are unchanged: only the dropout draws and float rounding differ.
-    Activation memory grows with the padded size (about 14 GB for 4 x 2,000 tokens in float32)."""
+    Activation memory grows faster than the padded size, and so does the time: on the four longest
+    ReAct examples (4 x 1,707 tokens) one micro-batch took 19 GB and 112 s whole in bfloat16, and
+    5.7 GB and 48 s in passes of 2,048 tokens (bench/bench_tune_memory.py)."""
     if pass_tokens is None:
         return [batch]
     passes, current = [], []
@@ -750,7 +754,7 @@ def cmd_tune(args) -> int:
                          batch_size=args.batch_size, grad_accum=args.grad_accum,
                          max_len=args.max_len, seed=args.seed, precision=args.precision,
                          max_tasks=args.max_tasks, dev_tasks=args.dev_tasks,
-                         checkpoint_every=args.checkpoint_every, pass_tokens=args.pass_tokens)
+                         checkpoint_every=args.checkpoint_every, pass_tokens=args.pass_tokens or None)
     try:
         config.check()
         for method in _methods(args.method):
@@ -769,8 +773,8 @@ def cmd_tune(args) -> int:
     return 0
 
 
-HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass, to fit less memory "
-                       "(e.g. 2048 on an 8 GB machine; the README gives measured peaks)"}
+HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass (0: none); lower it to fit "
+                       "less memory (the README gives measured peaks)"}
 
 
 def register(subparsers) -> None:

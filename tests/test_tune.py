@@ -331,6 +331,7 @@ def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_p
                                  "data_sha256": "ab", "total_steps": 9}
     tune._check_or_write_identity(tmp_path, identity())
     tune._check_or_write_identity(tmp_path, identity(checkpoint_every=1, keep_checkpoints=5))
-    tune._check_or_write_identity(tmp_path, identity(pass_tokens=2048))   # e.g. after running out of memory
+    tune._check_or_write_identity(tmp_path, identity(pass_tokens=1024))   # e.g. after running out of memory
+    tune._check_or_write_identity(tmp_path, identity(pass_tokens=None))
     with pytest.raises(tune.TuneError, match="config.lr"):
         tune._check_or_write_identity(tmp_path, identity(lr=1e-3))
