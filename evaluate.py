@@ -148,6 +148,12 @@ def manifest_differences(old: dict, new: dict) -> list[str]:
     return lines
 
 
+def grown_limit(old: int | None, new: int | None) -> int | None:
+    """A run's --limit after a resume: it may grow (None: every task) but never shrink, since the
+    records of a larger run stay in its directory."""
+    return None if old is None or new is None else max(old, new)
+
+
 def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
     """Create the run directory with `manifest`, or check an existing one agrees with it."""
     run_dir = Path(run_dir)
@@ -163,6 +169,10 @@ def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
             raise RunError(f"run directory {run_dir} was made with different settings:\n  "
                            + "\n  ".join(diff)
                            + "\nresume it with its own settings, or choose another --run directory")
+        limit = grown_limit(old["settings"].get("limit"), manifest["settings"].get("limit"))
+        if limit != old["settings"].get("limit"):     # the manifest says how far the run reaches
+            old = {**old, "settings": {**old["settings"], "limit": limit}}
+            write_json_atomic(path, old)
         return old
     if (run_dir / RECORDS).exists():
         raise RunError(f"{run_dir} has {RECORDS} but no {MANIFEST}; its settings are unknown, so it "

@@ -94,6 +94,21 @@ def test_resume_skips_done_tasks_and_matches_an_uninterrupted_run(tmp_path):
     assert sorted(ids) == [t.task_id for t in TASKS]
 
 
+def test_the_manifest_limit_grows_with_a_resumed_run_and_never_shrinks(tmp_path):
+    planner = mldt.make_planner("oracle")
+    limit_in_manifest = lambda: json.loads((tmp_path / "manifest.json").read_text())["settings"]["limit"]
+    evaluate.run(TASKS[:2], planner, None, tmp_path, SETTINGS | {"limit": 2}, progress=False)
+    evaluate.run(TASKS[:4], planner, None, tmp_path, SETTINGS | {"limit": 4}, progress=False)
+    assert limit_in_manifest() == 4
+    records = evaluate.run(TASKS[:1], planner, None, tmp_path, SETTINGS | {"limit": 1}, progress=False)
+    assert limit_in_manifest() == 4 and len(records) == 1
+    assert len(evaluate.load_run(tmp_path)[1]) == 4
+    evaluate.run(TASKS, planner, None, tmp_path, SETTINGS, progress=False)
+    assert limit_in_manifest() is None
+    evaluate.run(TASKS[:2], planner, None, tmp_path, SETTINGS | {"limit": 2}, progress=False)
+    assert limit_in_manifest() is None
+
+
 def test_a_torn_last_line_is_dropped_with_a_note_and_rerun(tmp_path, capsys):
     planner = mldt.make_planner("oracle")
     evaluate.run(TASKS[:3], planner, None, tmp_path, SETTINGS, progress=False)

@@ -149,3 +149,16 @@ def test_a_fine_tuned_row_ships_in_its_own_transcript_and_replays(tmp_path):
     _, got = evaluate.load_run(replayed[0])
     assert sorted(map(evaluate.comparable, got), key=str) == sorted(map(evaluate.comparable, want), key=str)
     assert sum(r["success"] for r in got) == len(TASKS) - 1
+
+
+def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
+    live = reference_backend(load("indistribution"), broken={"t001"})
+    run = lambda limit: reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live,
+                                           limit=limit, load=load, progress=False,
+                                           transcripts=tmp_path / "transcripts")
+    for limit in (2, 4, 1):            # a smaller limit later keeps what the run has
+        run(limit)
+        reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
+    _, got = evaluate.load_run(replayed[0])
+    assert sorted(r["task_id"] for r in got) == [t.task_id for t in TASKS[:4]]
