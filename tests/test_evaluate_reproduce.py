@@ -159,6 +159,10 @@ def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
     for limit in (2, 4, 1):            # a smaller limit later keeps what the run has
         run(limit)
         reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    # as on a fresh clone: a new live folder, run to a smaller limit from the shipped transcript
+    reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "fresh", backend=live, limit=1, load=load,
+                       progress=False, transcripts=tmp_path / "transcripts")
+    assert reproduce.ship(tmp_path / "fresh", tmp_path / "transcripts") == []
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     _, got = evaluate.load_run(replayed[0])
     assert sorted(r["task_id"] for r in got) == [t.task_id for t in TASKS[:4]]
