@@ -34,7 +34,6 @@ from typing import Sequence
 
 import evaluate
 from evaluate import DATASETS, RUNS_DIR, RunError
-from report import html_page  # noqa: F401  (grade.py's pages share the report's style)
 
 TRANSCRIPTS_DIR = evaluate.ROOT / "data" / "transcripts"
 REPRODUCE_DIR = RUNS_DIR / "reproduce"

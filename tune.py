@@ -104,6 +104,16 @@ class TrainConfig:
             raise TuneError("bad training settings: " + "; ".join(problems))
 
 
+def peak_rss_mb() -> int | None:
+    """This process's peak resident memory in MB (None where the platform cannot say)."""
+    try:
+        import resource
+    except ImportError:                         # Windows
+        return None
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(peak / (1024 * 1024 if sys.platform == "darwin" else 1024))   # bytes on macOS, KB on Linux
+
+
 def require_train_extra() -> None:
     """Raise TuneError saying how to install the [train] extra where it is missing."""
     try:
@@ -739,6 +749,7 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
         "versions": versions(),
         "machine": {"processor": platform.processor() or platform.machine(),
                     "cpu_bf16": cpu_has_bf16()},
+        "peak_rss_mb": peak_rss_mb(),          # the whole process: training, export and verification
     }
     write_atomic(out_dir / f"{stem}.json", dump_json(manifest))
     if verification:

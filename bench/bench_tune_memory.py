@@ -19,7 +19,6 @@ import argparse
 import json
 import os
 import platform
-import resource
 import subprocess
 import sys
 import time
@@ -68,7 +67,7 @@ def child(method: str, cap: int | None, train: bool, precision: str) -> dict:
             (loss / n_targets).backward()
         optimizer.step()
         result.update(passes=len(passes), seconds=round(time.perf_counter() - started, 1))
-    result["peak_rss_mb"] = round(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+    result["peak_rss_mb"] = tune.peak_rss_mb()
     return result
 
 
