@@ -63,7 +63,7 @@ class TrainConfig:
     (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len
     2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would;
     pass_tokens 2048 runs a batch of long examples as several forward passes, which is faster and
-    keeps a ReAct run under 8 GB (see forward_passes)."""
+    needs about a third of the memory (see forward_passes)."""
     rank: int = 8
     alpha: float = 16.0
     dropout: float = 0.05
