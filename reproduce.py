@@ -203,6 +203,21 @@ def tuned_plan(model: str = evaluate.DEFAULT_MODEL, adapters: Path = ADAPTERS_DI
                  if (path := adapters / f"{stem}-{method}.gguf").is_file())
 
 
+def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters: Path = ADAPTERS_DIR) -> tuple:
+    """The rows `mldt reproduce --live` runs: all, the oracle and the rows with demos (LIVE_PLAN), or
+    the fine-tuned rows (`tuned_plan`), keeping only `methods` where given."""
+    plan = {"all": LIVE_PLAN + tuned_plan(adapters=adapters), "demos": LIVE_PLAN,
+            "tuned": tuned_plan(adapters=adapters)}[rows]
+    if methods:
+        plan = tuple(entry for entry in plan if entry[0] in methods)
+    if not plan:
+        where = ADAPTERS_DIR.relative_to(evaluate.ROOT) if adapters == ADAPTERS_DIR else adapters
+        raise RunError(f"no {rows} rows for --methods {' '.join(methods)}" if methods else
+                       f"no adapters in {where}: train them (`make finetune`) or run the other rows "
+                       f"(--rows demos)")
+    return plan
+
+
 def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_MODEL,
              out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
              backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR) -> list[Path]:
@@ -296,9 +311,17 @@ def register(subparsers) -> None:
     p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
                    help="with --live: every row (default), only the oracle and the rows with N=3 demos "
                         "(LIVE_PLAN), or only the fine-tuned rows (the shipped adapters, no demos)")
+    p.add_argument("--methods", nargs="+", choices=mldt_methods(), metavar="METHOD",
+                   help="with --live: only these methods' rows (e.g. one per core: `--methods react` "
+                        "beside `--methods mldt embodied`)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts")
     p.add_argument("--out", type=Path, default=None, help="report folder (default results/report)")
     p.set_defaults(run=cmd_reproduce)
+
+
+def mldt_methods() -> tuple:
+    import mldt
+    return mldt.METHODS
 
 
 def cmd_report(args) -> int:
@@ -323,11 +346,7 @@ def cmd_reproduce(args) -> int:
             print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
             return 0
         if args.live:
-            plan = {"all": None, "demos": LIVE_PLAN, "tuned": tuned_plan()}[args.rows]
-            if plan == ():
-                raise RunError(f"no adapters in {ADAPTERS_DIR.relative_to(evaluate.ROOT)}: train them "
-                               f"(`make finetune`) or run the other rows (--rows demos)")
-            dirs, check = live_run(plan, limit=args.limit), None
+            dirs, check = live_run(live_plan(args.rows, args.methods), limit=args.limit), None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
         else:

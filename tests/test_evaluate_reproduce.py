@@ -166,3 +166,15 @@ def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     _, got = evaluate.load_run(replayed[0])
     assert sorted(r["task_id"] for r in got) == [t.task_id for t in TASKS[:4]]
+
+
+def test_the_live_plan_picks_rows_and_methods(tmp_path):
+    (tmp_path / "smollm2-135m-react.gguf").write_bytes(b"GGUF")
+    tuned = ("react", 0, str(tmp_path / "smollm2-135m-react.gguf"))
+    assert reproduce.live_plan("all", adapters=tmp_path) == reproduce.LIVE_PLAN + (tuned,)
+    assert reproduce.live_plan("demos", ["react", "oracle"], adapters=tmp_path) == (("oracle", 0), ("react", 3))
+    assert reproduce.live_plan("tuned", ["react"], adapters=tmp_path) == (tuned,)
+    with pytest.raises(evaluate.RunError, match="no tuned rows for --methods mldt"):
+        reproduce.live_plan("tuned", ["mldt"], adapters=tmp_path)
+    with pytest.raises(evaluate.RunError, match="no adapters in"):
+        reproduce.live_plan("tuned", adapters=tmp_path / "none")
