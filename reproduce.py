@@ -311,17 +311,13 @@ def register(subparsers) -> None:
     p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
                    help="with --live: every row (default), only the oracle and the rows with N=3 demos "
                         "(LIVE_PLAN), or only the fine-tuned rows (the shipped adapters, no demos)")
-    p.add_argument("--methods", nargs="+", choices=mldt_methods(), metavar="METHOD",
+    p.add_argument("--methods", nargs="+", choices=evaluate.METHOD_NAMES, metavar="METHOD",
                    help="with --live: only these methods' rows (e.g. one per core: `--methods react` "
                         "beside `--methods mldt embodied`)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts")
     p.add_argument("--out", type=Path, default=None, help="report folder (default results/report)")
     p.set_defaults(run=cmd_reproduce)
 
-
-def mldt_methods() -> tuple:
-    import mldt
-    return mldt.METHODS
 
 
 def cmd_report(args) -> int:

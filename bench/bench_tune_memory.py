@@ -1,12 +1,12 @@
 """Peak memory of LoRA training, and how `--pass-tokens` lowers it.
 
 For each method's corpus (the examples `mldt tune` trains on: `max_tasks` tasks), takes the worst
-micro-batch, the `batch_size` longest examples that fit `max_len`, and runs one training
-micro-batch on it (forward, backward, optimizer step) in a fresh process per precision and cap on
+micro-batch, the `batch_size` longest examples that fit `max_len`, and trains on it alone for one
+optimizer step of `tune.train` (forward, backward, update) in a fresh process per precision and cap on
 the forward passes (`tune.forward_passes`): no cap, the default, then smaller ones; float32, and
 bfloat16 autocast where the CPU has bf16 units (`mldt tune` picks it there). Each child reports
 its peak resident memory (ru_maxrss), so the figure is what `mldt tune` needs at most on that
-corpus, and the seconds the micro-batch took (comparable only within one run on a quiet machine).
+corpus, and the seconds the step took (comparable only within one run on a quiet machine).
 The first row, without training, is the loaded model alone.
 
     .venv/bin/python bench/bench_tune_memory.py [--methods react mldt] [--caps none 4096 2048 1024]
@@ -21,7 +21,7 @@ import os
 import platform
 import subprocess
 import sys
-import time
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -30,43 +30,32 @@ sys.path.insert(0, str(ROOT))
 import tune  # noqa: E402
 
 
-def worst_batch(tokenizer, method: str, config: tune.TrainConfig) -> list:
-    """The `batch_size` longest encoded training examples of the method's corpus that fit max_len."""
+def worst_batch(tokenizer, method: str, config: tune.TrainConfig) -> list[dict]:
+    """The `batch_size` longest training examples of the method's corpus that fit max_len."""
     corpus_dir = tune.CORPUS_DIR / method
     manifest = json.loads((corpus_dir / "manifest.json").read_text())
     examples = tune.select_tasks(tune.load_examples(corpus_dir / "train.json"),
                                  manifest["task_examples"]["train"], config.max_tasks, config.seed)
-    encoded = [item for item in (tune.encode_example(tokenizer, ex, config.max_len) for ex in examples)
-               if item is not None]
-    return sorted(encoded, key=lambda item: -len(item[0]))[:config.batch_size]
+    lengths = {id(ex): len(item[0]) for ex in examples
+               if (item := tune.encode_example(tokenizer, ex, config.max_len)) is not None}
+    return sorted((ex for ex in examples if id(ex) in lengths), key=lambda ex: -lengths[id(ex)])[:config.batch_size]
 
 
 def child(method: str, cap: int | None, train: bool, precision: str) -> dict:
-    """One measurement, in its own process: the peak RSS of loading the base (and training once)."""
-    import torch
-
-    torch.set_num_threads(1)
-    config = tune.TrainConfig(pass_tokens=cap)
+    """One measurement, in its own process: the peak RSS of loading the base, and with `train` of
+    one optimizer step of `tune.train` over the worst micro-batch alone."""
+    config = tune.TrainConfig(pass_tokens=cap, precision=precision, grad_accum=1, epochs=1.0)
     model, tokenizer = tune.load_base()
     batch = worst_batch(tokenizer, method, config)
+    lengths = [len(tune.encode_example(tokenizer, ex, config.max_len)[0]) for ex in batch]
     result = {"method": method, "pass_tokens": cap, "trained": train, "precision": precision,
-              "rows": len(batch), "longest": len(batch[0][0])}
+              "rows": len(batch), "longest": max(lengths)}
     if train:
-        peft_model = tune.apply_lora(model, config)
-        optimizer = torch.optim.AdamW([p for p in peft_model.parameters() if p.requires_grad], lr=config.lr)
-        lengths = [len(ids) for ids, _ in batch]
-        passes = tune.forward_passes(list(range(len(batch))), lengths, cap)
-        pad = tokenizer.pad_token_id if tokenizer.pad_token_id is not None else tokenizer.eos_token_id
-        n_targets = sum(sum(1 for label in labels[1:] if label != -100) for _, labels in batch)
-        peft_model.train()
-        started = time.perf_counter()
-        for part in passes:
-            input_ids, labels, mask = tune._collate([batch[i] for i in part], pad)
-            with tune._autocast(precision):
-                loss = tune.answer_loss_sum(peft_model, input_ids, labels, mask)
-            (loss / n_targets).backward()
-        optimizer.step()
-        result.update(passes=len(passes), seconds=round(time.perf_counter() - started, 1))
+        with tempfile.TemporaryDirectory() as work:
+            done = tune.train(tune.apply_lora(model, config), tokenizer, batch, [], config, Path(work),
+                              threads=1, log=lambda _: None)
+        passes = tune.forward_passes(list(range(len(batch))), sorted(lengths), cap)
+        result.update(passes=len(passes), seconds=round(done.seconds, 1))
     result["peak_rss_mb"] = tune.peak_rss_mb()
     return result
 
