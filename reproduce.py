@@ -247,12 +247,13 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
     return dirs
 
 
-def _covers_more(shipped: dict, manifest: dict) -> bool:
-    """True where a shipped manifest is the same run as `manifest` but reaches further (a larger
-    --limit); its transcript holds those calls, since a store only grows."""
+def _covers(shipped: dict, manifest: dict) -> bool:
+    """True where a shipped manifest is the same run as `manifest` and reaches as far or further (a
+    larger --limit; its transcript holds those calls, since a store only grows). Rewriting it would
+    change only its date and commit, or lose tasks."""
     old, new = shipped["settings"].get("limit"), manifest["settings"].get("limit")
     same = not evaluate.manifest_differences({k: v for k, v in shipped.items() if k != "transcript"}, manifest)
-    return same and old != new and evaluate.grown_limit(old, new) == old
+    return same and evaluate.grown_limit(old, new) == old
 
 
 def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[Path]:
@@ -271,8 +272,8 @@ def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[P
             continue
         stores.add(store)
         target = out_root / run_dir.parent.name / f"{settings['dataset']}.manifest.json"
-        if target.is_file() and _covers_more(json.loads(target.read_text(encoding="utf-8")), manifest):
-            continue                    # e.g. a fresh clone's run to a smaller --limit: keep the larger
+        if target.is_file() and _covers(json.loads(target.read_text(encoding="utf-8")), manifest):
+            continue                    # shipped already, or a fresh clone's run to a smaller --limit
         evaluate.write_json_atomic(target, {**manifest, "transcript": store})
         shipped.append(target)
     for store in sorted(stores):

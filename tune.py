@@ -58,7 +58,8 @@ class TrainConfig:
     epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of
     the 1,800 training tasks per method (the same number of tasks for every method, as the paper)
     and one epoch instead of ten (0.2-0.6 M tokens, 40-120 min per adapter), with a higher lr
-    (3e-4, common for LoRA on small models) and batch 16 for more optimizer steps. The answers are
+    (3e-4, common for LoRA on small models) and batch 16 for more optimizer steps (4 for the methods
+    with about one example per task, METHOD_DEFAULTS). The answers are
     short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by step 12 of 180
     (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len
     2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would;
@@ -102,6 +103,24 @@ class TrainConfig:
             problems.append(f"precision must be auto, bf16 or fp32 (got {self.precision!r})")
         if problems:
             raise TuneError("bad training settings: " + "; ".join(problems))
+
+
+# Embodied and ReAct have one example per task and MLDT-task about 1.3, so one epoch over 300 tasks
+# at an effective batch of 16 gave them 19-25 optimizer steps against MLDT's 180: their first
+# adapters still wrote one endless line or repeated a comment (README, "Fine-tuning"). An effective
+# batch of 4 gives them 75-100 steps for the same tokens and time.
+METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1}, "react": {"grad_accum": 1},
+                                    "mldt-task": {"grad_accum": 1}}
+
+
+def config_for(method: str, **given) -> TrainConfig:
+    """The training settings of `method`: TrainConfig's defaults, then the method's own
+    (METHOD_DEFAULTS), then the `given` ones that are not None."""
+    settings = {**METHOD_DEFAULTS.get(method, {}),
+                **{name: value for name, value in given.items() if value is not None}}
+    config = TrainConfig(**settings)
+    config.check()
+    return config
 
 
 def peak_rss_mb() -> int | None:
@@ -761,14 +780,15 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
 # ----------------------------------------------------------------------------- commands
 
 def cmd_tune(args) -> int:
-    config = TrainConfig(rank=args.rank, alpha=args.alpha, lr=args.lr, epochs=args.epochs,
-                         batch_size=args.batch_size, grad_accum=args.grad_accum,
-                         max_len=args.max_len, seed=args.seed, precision=args.precision,
-                         max_tasks=args.max_tasks, dev_tasks=args.dev_tasks,
-                         checkpoint_every=args.checkpoint_every, pass_tokens=args.pass_tokens or None)
+    given = {name: getattr(args, name) for name in CONFIG_OPTIONS}
+    no_cap = given["pass_tokens"] == 0                  # 0 on the command line: no cap
+    if no_cap:
+        given["pass_tokens"] = None
     try:
-        config.check()
         for method in _methods(args.method):
+            config = config_for(method, **given)
+            if no_cap:
+                config = dataclasses.replace(config, pass_tokens=None)
             manifest = tune_method(
                 method, config, corpus_dir=Path(args.corpus) / method if args.corpus else None,
                 work_dir=Path(args.work) / method if args.work else None,
@@ -784,6 +804,8 @@ def cmd_tune(args) -> int:
     return 0
 
 
+CONFIG_OPTIONS = ("rank", "alpha", "lr", "epochs", "batch_size", "grad_accum", "max_len", "seed",
+                  "max_tasks", "dev_tasks", "checkpoint_every", "pass_tokens", "precision")
 HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass (0: none); lower it to fit "
                        "less memory (the README gives measured peaks)"}
 
@@ -803,11 +825,14 @@ def register(subparsers) -> None:
                       help="stop after this many more steps (resume later)")
     tune.add_argument("--threads", type=int, default=2)
     tune.add_argument("--verify", type=int, default=8, help="dev examples to compare (0: skip)")
-    for name in ("rank", "alpha", "lr", "epochs", "batch_size", "grad_accum", "max_len", "seed",
-                 "max_tasks", "dev_tasks", "checkpoint_every", "pass_tokens"):
+    for name in CONFIG_OPTIONS:
         value = getattr(defaults, name)
-        kind = float if isinstance(value, float) else int
-        tune.add_argument("--" + name.replace("_", "-"), type=kind, default=value,
-                          help=HELP.get(name))
-    tune.add_argument("--precision", default=defaults.precision, choices=["auto", "bf16", "fp32"])
+        own = "".join(f"; {method} {settings[name]}"
+                      for method, settings in sorted(METHOD_DEFAULTS.items()) if name in settings)
+        help_text = " ".join(filter(None, [HELP.get(name), f"(default {value}{own})"]))
+        if name == "precision":
+            tune.add_argument("--precision", choices=["auto", "bf16", "fp32"], help=help_text)
+        else:
+            kind = float if isinstance(value, float) else int
+            tune.add_argument("--" + name.replace("_", "-"), type=kind, default=None, help=help_text)
     tune.set_defaults(run=cmd_tune)

@@ -159,6 +159,10 @@ def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
     for limit in (2, 4, 1):            # a smaller limit later keeps what the run has
         run(limit)
         reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    shipped = (tmp_path / "transcripts" / "embodied-smollm2-135m-n0" / "indistribution.manifest.json").read_bytes()
+    run(4)                             # the same run again ships nothing new: no churn in its manifest
+    assert reproduce.ship(tmp_path / "live", tmp_path / "transcripts") == []
+    assert (tmp_path / "transcripts" / "embodied-smollm2-135m-n0" / "indistribution.manifest.json").read_bytes() == shipped
     # as on a fresh clone: a new live folder, run to a smaller limit from the shipped transcript
     reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "fresh", backend=live, limit=1, load=load,
                        progress=False, transcripts=tmp_path / "transcripts")

@@ -230,6 +230,26 @@ def test_bad_training_settings_are_named(change, message):
         tune.TrainConfig(**change).check()
 
 
+def test_a_method_takes_its_own_defaults_under_the_settings_given():
+    assert tune.config_for("mldt").grad_accum == 4
+    assert tune.config_for("react").grad_accum == 1 and tune.config_for("embodied").grad_accum == 1
+    assert tune.config_for("react", grad_accum=2, rank=None).grad_accum == 2
+    assert tune.config_for("react", rank=None).rank == tune.TrainConfig().rank
+    with pytest.raises(tune.TuneError, match="rank"):
+        tune.config_for("mldt", rank=0)
+
+
+def test_the_tune_command_gives_each_method_its_settings(monkeypatch):
+    seen = {}
+    monkeypatch.setattr(tune, "tune_method", lambda method, config, **_: seen.setdefault(method, config) and None)
+    args = _parser().parse_args(["tune", "--method", "all", "--lr", "1e-3", "--pass-tokens", "0"])
+    assert args.run(args) == 0
+    assert sorted(seen) == sorted(corpus.CORPUS_METHODS)
+    assert {config.lr for config in seen.values()} == {1e-3}
+    assert all(config.pass_tokens is None for config in seen.values())
+    assert seen["mldt"].grad_accum == 4 and seen["mldt-task"].grad_accum == 1
+
+
 def _parser():
     import argparse
 
@@ -243,7 +263,7 @@ def _parser():
 def test_commands_are_registered():
     parser = _parser()
     args = parser.parse_args(["tune", "--method", "mldt-goal", "--rank", "4", "--max-steps", "3"])
-    assert args.run is tune.cmd_tune and args.rank == 4 and args.max_steps == 3 and args.alpha == 16.0
+    assert args.run is tune.cmd_tune and args.rank == 4 and args.max_steps == 3 and args.alpha is None
     args = parser.parse_args(["corpus", "--method", "all", "--teacher", "oracle"])
     assert args.run is corpus.cmd_corpus and args.max_retry == 1 and args.demos == 3
 
