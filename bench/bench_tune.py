@@ -93,7 +93,7 @@ def main(argv=None) -> int:
         print(f"bench_tune: skipped: {err}", file=sys.stderr)
         return 0
 
-    config = tune.TrainConfig()
+    config = tune.TrainConfig()                 # the defaults; each method's own are in its entry
     base = tune.load_base()
     precisions = ["fp32"] + (["bf16"] if args.bf16 or tune.cpu_has_bf16() else [])
     results = {}
@@ -102,18 +102,19 @@ def main(argv=None) -> int:
         if not (corpus_dir / "manifest.json").exists():
             print(f"{method}: no corpus (mldt corpus --method {method}); skipped", file=sys.stderr)
             continue
-        size = corpus_tokens(base[1], corpus_dir, config)
+        own = tune.config_for(method)           # the settings `mldt tune --method` trains with
+        size = corpus_tokens(base[1], corpus_dir, own)
         examples = tune.load_examples(corpus_dir / "train.json")
-        entry = {"corpus": size, "measured": []}
+        entry = {"corpus": size, "method_defaults": tune.METHOD_DEFAULTS.get(method, {}), "measured": []}
         for precision in precisions:
-            rate = measure(base, examples, config, precision, args.seconds, args.threads)
+            rate = measure(base, examples, own, precision, args.seconds, args.threads)
             rate["projected_adapter_seconds"] = (
-                round(config.epochs * size["tokens_per_epoch"] / rate["tokens_per_second"])
+                round(own.epochs * size["tokens_per_epoch"] / rate["tokens_per_second"])
                 if rate["tokens_per_second"] else None)
             entry["measured"].append(rate)
             print(f"{method} {precision}: {rate['tokens_per_second']} tok/s over {rate['micro_batches']} micro-batches; "
                   f"adapter ~{rate['projected_adapter_seconds']} s "
-                  f"({config.epochs:g} epochs x {size['tokens_per_epoch']} tokens)", flush=True)
+                  f"({own.epochs:g} epochs x {size['tokens_per_epoch']} tokens)", flush=True)
         shipped = tune.ADAPTERS_DIR / f"{tune.DEFAULT_BASE}-{method}.json"
         if shipped.exists():
             manifest = json.loads(shipped.read_text())
