@@ -10,7 +10,8 @@
    transcript's; the match rate is printed and reported.
 3. **Live** (`--live`, `make reproduce LIVE=1`): the whole shipped run again with the live model, one
    resumable run directory per dataset x method under `results/runs/live/`; `--ship` copies the
-   finished runs' manifests and the transcript into `data/transcripts/`.
+   finished runs' manifests and the transcript into `data/transcripts/`. Both first retire the runs
+   of an adapter retrained since (`retire_stale`), so that no row mixes two adapters.
 
 The live plan is the shipped run. LIVE_PLAN: the oracle, MLDT, Embodied and ReAct with N=3 retrieved
 demos (the paper's MLDT-ft and Table-3 settings, here for a small local model), then the two MLDT
@@ -256,6 +257,45 @@ def _covers(shipped: dict, manifest: dict) -> bool:
     return same and evaluate.grown_limit(old, new) == old
 
 
+def _stale(backend: dict, adapters: Path, checksums: dict) -> bool:
+    """True where `backend` (a manifest's or a transcript identity's) names an adapter that has been
+    retrained since: the file of that name in `adapters` is there with another sha256. A run whose
+    adapter file is absent (another folder, or not yet trained) is left alone."""
+    name, recorded = backend.get("adapter"), backend.get("adapter_sha256")
+    path = adapters / Path(name).name if name else None
+    if not recorded or path is None or not path.is_file():
+        return False
+    if path not in checksums:
+        checksums[path] = evaluate.sha256_file(path)
+    return checksums[path] != recorded
+
+
+def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR,
+                 adapters: Path = ADAPTERS_DIR) -> list[Path]:
+    """Remove what a retrained adapter made stale, so that no row mixes two adapters: the shipped
+    manifests and the live run directories made with an older file of the same name, and the
+    transcript stores in `out_root` that no current adapter recorded into. The paths removed, sorted."""
+    import llm
+    checksums, removed = {}, []
+    for manifest_path in sorted(out_root.glob("*/*.manifest.json")) if out_root.exists() else []:
+        if _stale(json.loads(manifest_path.read_text(encoding="utf-8")).get("backend", {}), adapters, checksums):
+            manifest_path.unlink()
+            removed.append(manifest_path)
+            if not any(manifest_path.parent.iterdir()):
+                manifest_path.parent.rmdir()
+    for run_dir in evaluate.find_runs(live_root) if live_root.exists() else []:
+        if _stale(json.loads((run_dir / evaluate.MANIFEST).read_text(encoding="utf-8")).get("backend", {}),
+                  adapters, checksums):
+            shutil.rmtree(run_dir)
+            removed.append(run_dir)
+    for store in sorted(out_root.glob("*+*.jsonl.gz")) if out_root.exists() else []:
+        identities = llm.TranscriptStore(store).identities().values()
+        if identities and all(_stale(identity, adapters, checksums) for identity in identities):
+            store.unlink()
+            removed.append(store)
+    return sorted(removed)
+
+
 def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[Path]:
     """Write the finished live runs' manifests into data/transcripts/, each naming its transcript
     store. The live run records its store there already (`live_run`); a store found only under
@@ -315,10 +355,21 @@ def register(subparsers) -> None:
     p.add_argument("--methods", nargs="+", choices=evaluate.METHOD_NAMES, metavar="METHOD",
                    help="with --live: only these methods' rows (e.g. one per core: `--methods react` "
                         "beside `--methods mldt embodied`)")
-    p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts")
+    p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts "
+                   "(with --live or alone; both first retire the runs of adapters retrained since)")
+    p.add_argument("--no-report", action="store_true",
+                   help="with --live: do not rebuild the report from the live rows (for chained runs)")
     p.add_argument("--out", type=Path, default=None, help="report folder (default results/report)")
     p.set_defaults(run=cmd_reproduce)
 
+
+
+def _shown(path: Path) -> Path:
+    """`path` relative to the kit, where it is inside it."""
+    try:
+        return path.relative_to(evaluate.ROOT)
+    except ValueError:
+        return path
 
 
 def cmd_report(args) -> int:
@@ -339,13 +390,19 @@ def cmd_reproduce(args) -> int:
     import report
     started = time.monotonic()
     try:
+        if args.live or args.ship:
+            for path in retire_stale():
+                print(f"retired {_shown(path)}: made with an adapter retrained since")
         if args.ship and not args.live:
-            print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
+            print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             return 0
         if args.live:
             dirs, check = live_run(live_plan(args.rows, args.methods), limit=args.limit), None
             if args.ship:
-                print(f"shipped {len(ship())} finished runs into {TRANSCRIPTS_DIR.relative_to(evaluate.ROOT)}")
+                print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
+            if args.no_report:
+                print(f"done ({time.monotonic() - started:.0f} s); report not rebuilt (--no-report)")
+                return 0
         else:
             shutil.rmtree(REPRODUCE_DIR, ignore_errors=True)
             dirs = oracle_runs(REPRODUCE_DIR) + replay_shipped(REPRODUCE_DIR)
@@ -354,11 +411,7 @@ def cmd_reproduce(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1(), spot_check=check)
-    try:
-        shown = path.relative_to(evaluate.ROOT)
-    except ValueError:
-        shown = path
-    print(f"report: {shown}  ({time.monotonic() - started:.0f} s)")
+    print(f"report: {_shown(path)}  ({time.monotonic() - started:.0f} s)")
     if check is not None:
         print("spot check: " + (report.spot_check_line(check) if check["compared"] else
                                 "no shipped transcripts of the default model to compare with"))

@@ -3,7 +3,10 @@ the default `repeat_penalty` of llm.LlamaBackend. Besides SR, it counts MLDT's c
 right when given the perfect upstream answers (where the penalty hurts copying names and ids).
 
     .venv/bin/python bench/penalty_sweep.py [--tasks 6] [--call-tasks 20] [--methods embodied,react,mldt,mldt-goal,mldt-task] [--demos 3]
-                                            [--dataset indistribution] [--model smollm2-135m]
+                                            [--dataset indistribution] [--model smollm2-135m] [--adapter A.gguf] [--out F]
+
+With `--adapter` (a fine-tuned method, usually `--demos 0 --call-tasks 0`) it measures whether the
+penalty stops an adapter's answers from looping: `runaway` counts the calls cut at the cap.
 
 The paper decodes with Hugging Face's repetition_penalty=1.1, over the whole context; the 1.1 run
 here does the same (`penalty_last_n=-1`: prompt and generated tokens). Generation is capped per level
@@ -27,7 +30,7 @@ import llm  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
 
-OUT = ROOT / "results" / "bench" / "penalty_sweep.json"
+OUT = ROOT / "results" / "bench" / "penalty_sweep.json"   # --out to keep another sweep beside it
 TRANSCRIPT = ROOT / "results" / "tmp" / "penalty_sweep.jsonl.gz"
 PENALTIES = (1.0, 1.1)
 # Caps well above a correct answer (Embodied's longest dev answer has 22 lines, ~270 tokens), so only
@@ -49,8 +52,7 @@ def call_accuracy(tasks: list, store, args) -> list[dict]:
     parsers = {"task": (mldt.parse_subtasks, P.GOAL_MARKER), "action": (mldt.parse_actions, P.ACTION_MARKER)}
     rows = []
     for penalty in PENALTIES:
-        live = llm.open_backend(args.model, repeat_penalty=penalty)
-        backend = llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+        backend = open_recorded(args, store, penalty)
         counts = {level: [0, 0] for level in parsers}
         for task in tasks:
             for level, prompt, answer in mldt.reference_outputs(task, "mldt", demos=args.demos, max_tokens=MAX_TOKENS):
@@ -64,6 +66,13 @@ def call_accuracy(tasks: list, store, args) -> list[dict]:
     return rows
 
 
+def open_recorded(args, store, penalty: float):
+    """The model (and adapter) at `penalty`, answering from `store` what it already holds."""
+    settings = {"adapter": args.adapter} if args.adapter else {}
+    live = llm.open_backend(args.model, repeat_penalty=penalty, **settings)
+    return llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--tasks", type=int, default=6, help="tasks per method for SR")
@@ -72,6 +81,8 @@ def main(argv=None) -> int:
     parser.add_argument("--demos", type=int, default=3)
     parser.add_argument("--dataset", default="indistribution")
     parser.add_argument("--model", default="smollm2-135m")
+    parser.add_argument("--adapter", help="a LoRA adapter (.gguf) for every call")
+    parser.add_argument("--out", type=Path, default=OUT, help="the JSON figures (default %(default)s)")
     args = parser.parse_args(argv)
     tasks = sample(datagen.load_tasks(args.dataset), args.tasks)
     store = llm.TranscriptStore(TRANSCRIPT)
@@ -80,8 +91,7 @@ def main(argv=None) -> int:
     for method in args.methods.split(","):
         planner = mldt.make_planner(method, demos=args.demos, max_tokens=MAX_TOKENS)
         for penalty in PENALTIES:
-            live = llm.open_backend(args.model, repeat_penalty=penalty)
-            backend = llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+            backend = open_recorded(args, store, penalty)
             records = []
             for task in tasks:
                 records.append(evaluate.run_task(task, planner, backend))
@@ -91,21 +101,25 @@ def main(argv=None) -> int:
             rows.append({"method": method, "repeat_penalty": penalty, "tasks": len(records),
                          "successes": sum(bool(r["success"]) for r in records),
                          "executable": sum(bool(r["executable"]) for r in records),
+                         "runaway": sum(o.get("finish_reason") == "length" for r in records for o in r["outputs"]),
                          "metrics": summary, "task_ids": [t.task_id for t in tasks]})
-    calls = call_accuracy(sample(datagen.load_tasks(args.dataset), args.call_tasks), store, args)
-    result = {"dataset": args.dataset, "model": args.model, "demos": args.demos, "penalty_last_n": -1,
+    calls = call_accuracy(sample(datagen.load_tasks(args.dataset), args.call_tasks), store, args) \
+        if args.call_tasks > 0 else []
+    result = {"dataset": args.dataset, "model": args.model, "adapter": args.adapter and Path(args.adapter).name,
+              "demos": args.demos, "penalty_last_n": -1,
               "call_tasks": args.call_tasks,
               "max_tokens": MAX_TOKENS,
               "rows": rows, "calls": calls, "seconds": round(time.perf_counter() - started, 1)}
-    evaluate.write_json_atomic(OUT, result)
-    print("| method | repeat_penalty | SR | executable | GCR % |\n|---|---|---|---|---|")
+    evaluate.write_json_atomic(args.out, result)
+    print("| method | repeat_penalty | SR | executable | GCR % | calls cut at the cap |\n|---|---|---|---|---|---|")
     for row in rows:
         print(f"| {row['method']} | {row['repeat_penalty']} | {row['successes']}/{row['tasks']} | "
-              f"{row['executable']}/{row['tasks']} | {row['metrics']['gcr']:.1f} |")
-    print("\n| MLDT call level | repeat_penalty | answers equal to the perfect one |\n|---|---|---|")
+              f"{row['executable']}/{row['tasks']} | {row['metrics']['gcr']:.1f} | {row['runaway']} |")
+    if calls:
+        print("\n| MLDT call level | repeat_penalty | answers equal to the perfect one |\n|---|---|---|")
     for row in calls:
         print(f"| {row['level']} | {row['repeat_penalty']} | {row['exact']}/{row['calls']} |")
-    print(f"wrote {OUT.relative_to(ROOT)}")
+    print(f"wrote {args.out}")
     return 0
 
 

@@ -182,3 +182,51 @@ def test_the_live_plan_picks_rows_and_methods(tmp_path):
         reproduce.live_plan("tuned", ["mldt"], adapters=tmp_path)
     with pytest.raises(evaluate.RunError, match="no adapters in"):
         reproduce.live_plan("tuned", adapters=tmp_path / "none")
+
+
+def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path):
+    adapters = tmp_path / "adapters"
+    adapters.mkdir()
+    adapter = adapters / "smollm2-135m-embodied.gguf"
+    adapter.write_bytes(b"GGUF first training")
+    live = reference_backend(load("indistribution"))
+    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": evaluate.sha256_file(adapter)}
+    for plan, backend in (((("embodied", 0, str(adapter)),), live), ((("embodied", 0),), reference_backend(TASKS))):
+        reproduce.live_run(plan=plan, out_root=tmp_path / "live", backend=backend, load=load, progress=False,
+                           transcripts=tmp_path / "transcripts")
+    reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()) == before
+
+    adapter.write_bytes(b"GGUF second training")
+    retired = reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters)
+    tuned = "embodied-smollm2-135m-smollm2-135m-embodied-n0"
+    assert [p.relative_to(tmp_path).as_posix() for p in retired] == [
+        *(f"live/{tuned}/{dataset}" for dataset in sorted(evaluate.DATASETS)),
+        f"transcripts/{tuned}/indistribution.manifest.json", f"transcripts/{tuned}/longtasks.manifest.json",
+        "transcripts/smollm2-135m+smollm2-135m-embodied.jsonl.gz"]
+    assert not (tmp_path / "transcripts" / tuned).exists()
+    # the row without the adapter is untouched and still replays
+    assert (tmp_path / "transcripts" / "smollm2-135m.jsonl.gz").is_file()
+    replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
+    assert [d.parent.name for d in replayed] == ["embodied-smollm2-135m-n0"] * 2
+    # the retrained adapter's run starts afresh where the old one was
+    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": evaluate.sha256_file(adapter)}
+    reproduce.live_run(plan=(("embodied", 0, str(adapter)),), out_root=tmp_path / "live", backend=live,
+                       load=load, progress=False, transcripts=tmp_path / "transcripts")
+    assert len(reproduce.ship(tmp_path / "live", tmp_path / "transcripts")) == 2
+    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+
+
+def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
+    calls = []
+    monkeypatch.setattr(reproduce, "retire_stale", lambda: calls.append("retire") or [])
+    monkeypatch.setattr(reproduce, "live_run", lambda plan, limit: calls.append(("live", plan, limit)) or [])
+    monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
+    monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods: (("react", 3),))
+    import report
+    monkeypatch.setattr(report, "build_report", lambda *a, **k: pytest.fail("the report was rebuilt"))
+    assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2"]) == 0
+    assert calls == ["retire", ("live", (("react", 3),), 2), "ship"]
+    assert "report not rebuilt" in capsys.readouterr().out
