@@ -312,11 +312,11 @@ def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings:
     the order never changes a number."""
     run_dir = Path(run_dir)
     manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
-    with _exclusive(run_dir):
+    with exclusive(run_dir):
         return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label)
 
 
-class _exclusive:
+class exclusive:
     """Holds an exclusive lock on a run directory, so two processes never append to one run."""
 
     def __init__(self, run_dir: Path):

@@ -26,6 +26,7 @@ calls a killed task had already made.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
 import sys
@@ -257,10 +258,13 @@ def _covers(shipped: dict, manifest: dict) -> bool:
     return same and evaluate.grown_limit(old, new) == old
 
 
-def _stale(backend: dict, adapters: Path, checksums: dict) -> bool:
-    """True where `backend` (a manifest's or a transcript identity's) names an adapter that has been
-    retrained since: the file of that name in `adapters` is there with another sha256. A run whose
-    adapter file is absent (another folder, or not yet trained) is left alone."""
+def _stale(backend, adapters: Path, checksums: dict) -> bool:
+    """True where `backend` (a manifest's or a transcript identity's) names an adapter of `adapters`
+    that has been retrained since: the file of that name is there with another sha256. A run whose
+    adapter file is not in `adapters` (not yet trained, or trained elsewhere under another name) is
+    left alone; manifests record the adapter's file name only, so the live runs, which take their
+    adapters from `adapters`, are the ones this is for."""
+    backend = backend if isinstance(backend, dict) else {}
     name, recorded = backend.get("adapter"), backend.get("adapter_sha256")
     path = adapters / Path(name).name if name else None
     if not recorded or path is None or not path.is_file():
@@ -270,28 +274,64 @@ def _stale(backend: dict, adapters: Path, checksums: dict) -> bool:
     return checksums[path] != recorded
 
 
-def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR,
-                 adapters: Path = ADAPTERS_DIR) -> list[Path]:
-    """Remove what a retrained adapter made stale, so that no row mixes two adapters: the shipped
-    manifests and the live run directories made with an older file of the same name, and the
-    transcript stores in `out_root` that no current adapter recorded into. The paths removed, sorted."""
+def _backend_of(path: Path) -> dict | None:
+    """The `backend` of the manifest at `path`, or None (with a warning) where it cannot be read."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8")).get("backend")
+    except (OSError, ValueError, AttributeError) as err:
+        print(f"warning: {path} left alone: it cannot be read ({err})", file=sys.stderr)
+        return None
+
+
+def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, adapters: Path = ADAPTERS_DIR,
+                 only: Sequence[str] | None = None) -> list[Path]:
+    """Remove what a retrained adapter made stale, so that no row mixes two adapters: the live run
+    directories and the shipped manifests made with an older file of the same name in `adapters`, and
+    the transcript stores in `out_root` that only such older files recorded into. `only` (adapter file
+    names) limits it to those adapters' rows, so that a live run touches no other row. An adapter with
+    a run directory that another process is evaluating is left alone, store and all. The paths
+    removed, sorted."""
     import llm
-    checksums, removed = {}, []
-    for manifest_path in sorted(out_root.glob("*/*.manifest.json")) if out_root.exists() else []:
-        if _stale(json.loads(manifest_path.read_text(encoding="utf-8")).get("backend", {}), adapters, checksums):
-            manifest_path.unlink()
-            removed.append(manifest_path)
-            if not any(manifest_path.parent.iterdir()):
-                manifest_path.parent.rmdir()
+    checksums, removed, busy = {}, [], set()
+    wanted = None if only is None else {Path(name).name for name in only}
+
+    def stale(backend) -> bool:
+        name = Path(backend.get("adapter") or "").name if isinstance(backend, dict) else ""
+        return (wanted is None or name in wanted) and name not in busy and _stale(backend, adapters, checksums)
+
+    runs: dict[str, list[Path]] = {}
     for run_dir in evaluate.find_runs(live_root) if live_root.exists() else []:
-        if _stale(json.loads((run_dir / evaluate.MANIFEST).read_text(encoding="utf-8")).get("backend", {}),
-                  adapters, checksums):
-            shutil.rmtree(run_dir)
-            removed.append(run_dir)
+        backend = _backend_of(run_dir / evaluate.MANIFEST)
+        if stale(backend):
+            runs.setdefault(Path(backend["adapter"]).name, []).append(run_dir)
+    for name, run_dirs in sorted(runs.items()):
+        with contextlib.ExitStack() as locks:
+            try:
+                for run_dir in run_dirs:
+                    locks.enter_context(evaluate.exclusive(run_dir))
+            except RunError as err:
+                busy.add(name)
+                print(f"warning: the runs of {name} left alone: {err}", file=sys.stderr)
+                continue
+            for run_dir in run_dirs:
+                shutil.rmtree(run_dir)
+                removed.append(run_dir)
+                with contextlib.suppress(OSError):
+                    run_dir.parent.rmdir()            # where it was the run's last set
+    for manifest_path in sorted(out_root.glob("*/*.manifest.json")) if out_root.exists() else []:
+        if stale(_backend_of(manifest_path)):
+            manifest_path.unlink(missing_ok=True)
+            removed.append(manifest_path)
+            with contextlib.suppress(OSError):
+                manifest_path.parent.rmdir()
     for store in sorted(out_root.glob("*+*.jsonl.gz")) if out_root.exists() else []:
-        identities = llm.TranscriptStore(store).identities().values()
-        if identities and all(_stale(identity, adapters, checksums) for identity in identities):
-            store.unlink()
+        try:
+            identities = list(llm.TranscriptStore(store).identities().values())
+        except (OSError, llm.TranscriptError) as err:
+            print(f"warning: {store} left alone: {err}", file=sys.stderr)
+            continue
+        if identities and all(stale(identity) for identity in identities):
+            store.unlink(missing_ok=True)
             removed.append(store)
     return sorted(removed)
 
@@ -390,14 +430,18 @@ def cmd_reproduce(args) -> int:
     import report
     started = time.monotonic()
     try:
+        if args.no_report and not args.live:
+            raise RunError("--no-report goes with --live (the other commands exist to build the report)")
+        plan = live_plan(args.rows, args.methods) if args.live else None
         if args.live or args.ship:
-            for path in retire_stale():
+            adapters = None if plan is None else [entry[2] for entry in plan if len(entry) > 2]
+            for path in retire_stale(only=adapters):
                 print(f"retired {_shown(path)}: made with an adapter retrained since")
         if args.ship and not args.live:
             print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             return 0
         if args.live:
-            dirs, check = live_run(live_plan(args.rows, args.methods), limit=args.limit), None
+            dirs, check = live_run(plan, limit=args.limit), None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             if args.no_report:

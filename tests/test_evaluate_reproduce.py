@@ -200,8 +200,16 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()) == before
 
     adapter.write_bytes(b"GGUF second training")
-    retired = reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters)
+    # another adapter's rows are not this run's business; a run another process evaluates is left alone
+    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
+                                  only=["smollm2-135m-react.gguf"]) == []
     tuned = "embodied-smollm2-135m-smollm2-135m-embodied-n0"
+    with evaluate.exclusive(tmp_path / "live" / tuned / "longtasks"):
+        assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file() and p.name != ".lock") \
+        == sorted(p for p in before if p.name != ".lock")
+    retired = reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
+                                     only=[adapter.name])
     assert [p.relative_to(tmp_path).as_posix() for p in retired] == [
         *(f"live/{tuned}/{dataset}" for dataset in sorted(evaluate.DATASETS)),
         f"transcripts/{tuned}/indistribution.manifest.json", f"transcripts/{tuned}/longtasks.manifest.json",
@@ -219,14 +227,38 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
 
 
+def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_for_the_user(tmp_path, capsys):
+    import llm
+    adapters, out = tmp_path / "adapters", tmp_path / "transcripts"
+    adapters.mkdir()
+    out.mkdir()
+    (adapters / "smollm2-135m-react.gguf").write_bytes(b"GGUF now")
+    store = llm.TranscriptStore(out / "smollm2-135m+smollm2-135m-react.jsonl.gz")
+    for content in (b"GGUF before", b"GGUF now"):
+        store.add_identity({"kind": "llama.cpp", "adapter": "smollm2-135m-react.gguf",
+                            "adapter_sha256": evaluate.sha256_text(content.decode())})
+    (out / "smollm2-135m+smollm2-135m-mldt.jsonl.gz").write_bytes(b"not a transcript")
+    (out / "broken-run").mkdir()
+    (out / "broken-run" / "indistribution.manifest.json").write_text("{")
+    assert reproduce.retire_stale(tmp_path / "live", out, adapters) == []
+    assert sorted(p.name for p in out.rglob("*") if p.is_file()) == [
+        "indistribution.manifest.json", "smollm2-135m+smollm2-135m-mldt.jsonl.gz",
+        "smollm2-135m+smollm2-135m-react.jsonl.gz"]
+    err = capsys.readouterr().err
+    assert "broken-run/indistribution.manifest.json left alone" in err and "mldt.jsonl.gz left alone" in err
+
+
 def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
-    calls = []
-    monkeypatch.setattr(reproduce, "retire_stale", lambda: calls.append("retire") or [])
+    calls, plan = [], (("react", 3), ("react", 0, "adapters/smollm2-135m-react.gguf"))
+    monkeypatch.setattr(reproduce, "retire_stale", lambda only: calls.append(("retire", only)) or [])
     monkeypatch.setattr(reproduce, "live_run", lambda plan, limit: calls.append(("live", plan, limit)) or [])
     monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
-    monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods: (("react", 3),))
+    monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods: plan)
     import report
     monkeypatch.setattr(report, "build_report", lambda *a, **k: pytest.fail("the report was rebuilt"))
     assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2"]) == 0
-    assert calls == ["retire", ("live", (("react", 3),), 2), "ship"]
+    # only the adapters of the rows it runs are checked for a retraining
+    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, 2), "ship"]
     assert "report not rebuilt" in capsys.readouterr().out
+    assert reproduce.main(["--no-report"]) == 2
+    assert "--no-report goes with --live" in capsys.readouterr().err
