@@ -213,9 +213,8 @@ def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters:
     if methods:
         plan = tuple(entry for entry in plan if entry[0] in methods)
     if not plan:
-        where = ADAPTERS_DIR.relative_to(evaluate.ROOT) if adapters == ADAPTERS_DIR else adapters
         raise RunError(f"no {rows} rows for --methods {' '.join(methods)}" if methods else
-                       f"no adapters in {where}: train them (`make finetune`) or run the other rows "
+                       f"no adapters in {_shown(adapters)}: train them (`make finetune`) or run the other rows "
                        f"(--rows demos)")
     return plan
 
@@ -258,20 +257,19 @@ def _covers(shipped: dict, manifest: dict) -> bool:
     return same and evaluate.grown_limit(old, new) == old
 
 
-def _stale(backend, adapters: Path, checksums: dict) -> bool:
-    """True where `backend` (a manifest's or a transcript identity's) names an adapter of `adapters`
-    that has been retrained since: the file of that name is there with another sha256. A run whose
-    adapter file is not in `adapters` (not yet trained, or trained elsewhere under another name) is
-    left alone; manifests record the adapter's file name only, so the live runs, which take their
-    adapters from `adapters`, are the ones this is for."""
+def _retrained(backend, adapters: Path) -> str | None:
+    """The adapter's file name where `backend` (a manifest's or a transcript identity's) names an
+    adapter of `adapters` that has been retrained since (the file of that name is there with another
+    sha256), else None. A run whose adapter file is not in `adapters` (not yet trained, or trained
+    elsewhere under another name) is left alone; manifests record the adapter's file name only, so the
+    live runs, which take their adapters from `adapters`, are the ones this is for."""
+    import llm
     backend = backend if isinstance(backend, dict) else {}
-    name, recorded = backend.get("adapter"), backend.get("adapter_sha256")
-    path = adapters / Path(name).name if name else None
-    if not recorded or path is None or not path.is_file():
-        return False
-    if path not in checksums:
-        checksums[path] = evaluate.sha256_file(path)
-    return checksums[path] != recorded
+    name, recorded = Path(backend.get("adapter") or "").name, backend.get("adapter_sha256")
+    path = adapters / name
+    if name and recorded and path.is_file() and llm.file_sha256(path) != recorded:
+        return name
+    return None
 
 
 def _backend_of(path: Path) -> dict | None:
@@ -292,18 +290,17 @@ def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, a
     a run directory that another process is evaluating is left alone, store and all. The paths
     removed, sorted."""
     import llm
-    checksums, removed, busy = {}, [], set()
+    removed, busy = [], set()
     wanted = None if only is None else {Path(name).name for name in only}
 
-    def stale(backend) -> bool:
-        name = Path(backend.get("adapter") or "").name if isinstance(backend, dict) else ""
-        return (wanted is None or name in wanted) and name not in busy and _stale(backend, adapters, checksums)
+    def stale(backend) -> str | None:
+        name = _retrained(backend, adapters)
+        return name if name and (wanted is None or name in wanted) and name not in busy else None
 
     runs: dict[str, list[Path]] = {}
     for run_dir in evaluate.find_runs(live_root) if live_root.exists() else []:
-        backend = _backend_of(run_dir / evaluate.MANIFEST)
-        if stale(backend):
-            runs.setdefault(Path(backend["adapter"]).name, []).append(run_dir)
+        if name := stale(_backend_of(run_dir / evaluate.MANIFEST)):
+            runs.setdefault(name, []).append(run_dir)
     for name, run_dirs in sorted(runs.items()):
         with contextlib.ExitStack() as locks:
             try:
