@@ -8,7 +8,8 @@ the shipped GGUF (no embedding or output layers, so llama.cpp can load the adapt
 raw instruction (no chat template, as the paper), the target its answer plus EOS, and the loss is on
 the target only. bfloat16 autocast where the CPU has bf16 units, else float32; a fixed seed; a
 checkpoint every N steps, and a run started again resumes from the last one and gives the same
-weights as one that never stopped; the loss curve is appended to `loss.jsonl` as it trains.
+weights as one that never stopped; the loss curve is appended to `loss.jsonl` as it trains. The
+work folder's files (identity, checkpoints, loss log) are read and written by checkpoints.py.
 
 Export and verification. The adapter is written as a llama.cpp GGUF LoRA by the kit's exporter
 (`lora_gguf.py`) and checked: greedy answers of the torch model and of llama.cpp with the adapter
@@ -25,17 +26,16 @@ import dataclasses
 import hashlib
 import json
 import math
-import os
 import platform
 import random
 import shutil
 import sys
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
+import checkpoints
 from corpus import (CORPUS_DIR, CORPUS_METHODS, ROOT, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
 from fetch import write_atomic
@@ -214,26 +214,10 @@ def _base_sha256(base: str, path: Path) -> str:
     return fetch.MODELS[base].sha256 if base in fetch.MODELS else sha256_file(path)
 
 
-@contextlib.contextmanager
-def staged_dir(final: Path, prefix: str):
-    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
-    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
-    try:
-        yield tmp
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-
-
 def _save_base(model, tokenizer, folder: Path) -> None:
     from safetensors.torch import save_file
 
-    with staged_dir(folder, prefix=f".{folder.name}.") as tmp:
+    with checkpoints.staged_dir(folder, prefix=f".{folder.name}.") as tmp:
         # transformers refuses save_pretrained on a model read from GGUF; the weights are plain
         # float32, so write them and the config directly (the tied output layer is the embedding).
         state = model.state_dict()
@@ -452,16 +436,19 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
 
     run_identity = {"config": dataclasses.asdict(config), "examples": len(encoded),
                     "data_sha256": _encoded_digest(encoded), "total_steps": total_steps}
-    _check_or_write_identity(work_dir, run_identity)
+    checkpoints.check_or_write_identity(work_dir, run_identity)
     params = [p for p in peft_model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=config.weight_decay)
-    step, tokens_done, seconds_before = 0, 0, 0.0
-    resumed_from = _resume(peft_model, optimizer, work_dir)
-    if resumed_from is not None:
-        state = json.loads((_checkpoint_dir(work_dir, resumed_from) / "state.json").read_text())
-        step, tokens_done, seconds_before = state["step"], state["tokens"], state["seconds"]
+    step, tokens_done, seconds_before, resumed_from = 0, 0, 0.0, None
+    saved = checkpoints.latest_checkpoint(work_dir)
+    if saved is not None:
+        load_lora_state(peft_model, saved.lora)
+        optimizer.load_state_dict(saved.optimizer)
+        torch.set_rng_state(saved.rng)
+        step, tokens_done, seconds_before = saved.step, saved.tokens, saved.seconds
+        resumed_from = step
         log(f"resuming from step {step} of {total_steps}")
-    _truncate_log(work_dir / "loss.jsonl", step)
+    checkpoints.truncate_log(work_dir / "loss.jsonl", step)
     last = total_steps if max_steps is None else min(total_steps, step + max_steps)
 
     lengths = [len(ids) for ids, _ in encoded]
@@ -497,7 +484,9 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
                                        "tokens": tokens_done, "seconds": round(elapsed, 2)}) + "\n")
             loss_log.flush()
             if step % config.checkpoint_every == 0 or step == last:
-                _save_checkpoint(peft_model, optimizer, work_dir, step, tokens_done, elapsed, config)
+                state = checkpoints.Checkpoint(step, tokens_done, elapsed, lora_state(peft_model),
+                                               optimizer.state_dict(), torch.get_rng_state())
+                checkpoints.save_checkpoint(work_dir, state, config.keep_checkpoints)
             if step % max(1, steps_per_epoch // 4) == 0 or step == last:
                 log(f"step {step}/{total_steps} loss {loss_total / n_targets:.4f} "
                     f"lr {lr:.2e} {tokens_done / max(elapsed, 1e-9):.0f} tok/s")
@@ -508,7 +497,7 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
                 loss_log.write(json.dumps({"step": step, "split": "dev", "loss": dev_loss}) + "\n")
     elapsed = seconds_before + time.monotonic() - started
     return TrainResult(step, total_steps, tokens_done, elapsed,
-                       _final_train_loss(work_dir / "loss.jsonl", steps_per_epoch), dev_loss,
+                       checkpoints.final_train_loss(work_dir / "loss.jsonl", steps_per_epoch), dev_loss,
                        resumed_from, skipped, len(encoded), precision, threads,
                        work_dir / "loss.jsonl")
 
@@ -518,107 +507,6 @@ def _encoded_digest(encoded: list) -> str:
     for ids, labels in encoded:
         digest.update(json.dumps([ids, labels]).encode())
     return digest.hexdigest()
-
-
-# Settings a resume may change: they do not change what is optimized (pass_tokens only how the
-# micro-batches are split for memory), so a run that ran out of memory can go on with a lower cap.
-BOOKKEEPING = ("checkpoint_every", "keep_checkpoints", "pass_tokens")
-
-
-def _check_or_write_identity(work_dir: Path, identity: dict) -> None:
-    path = work_dir / "config.json"
-    if path.exists():
-        def weights_part(run: dict) -> dict:
-            return {**run, "config": {k: v for k, v in run["config"].items() if k not in BOOKKEEPING}}
-        old, identity = weights_part(json.loads(path.read_text(encoding="utf-8"))), weights_part(identity)
-        if old != identity:
-            differ = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
-            if "config" in differ:
-                differ.remove("config")
-                differ += sorted(f"config.{k}" for k in set(old["config"]) | set(identity["config"])
-                                 if old["config"].get(k) != identity["config"].get(k))
-            raise TuneError(f"{work_dir} holds a run with other settings or data ({', '.join(differ)}); "
-                            "use --fresh to start over or another work directory")
-        return
-    write_atomic(path, dump_json(identity))
-
-
-def _checkpoint_dir(work_dir: Path, step: int) -> Path:
-    return work_dir / "checkpoints" / f"step-{step:06d}"
-
-
-def _checkpoints(work_dir: Path) -> list[int]:
-    folder = work_dir / "checkpoints"
-    if not folder.is_dir():
-        return []
-    steps = []
-    for entry in folder.iterdir():
-        if entry.name.startswith("step-") and (entry / "state.json").exists():
-            steps.append(int(entry.name[5:]))
-    return sorted(steps)
-
-
-def _save_checkpoint(peft_model, optimizer, work_dir: Path, step: int, tokens: int,
-                     seconds: float, config: TrainConfig) -> None:
-    """LoRA weights, optimizer and torch RNG state, written to a temporary folder then renamed."""
-    import torch
-    from safetensors.torch import save_file
-
-    with staged_dir(_checkpoint_dir(work_dir, step), prefix=f".step-{step:06d}.") as tmp:
-        save_file(lora_state(peft_model), str(tmp / "adapter.safetensors"))
-        torch.save({"optimizer": optimizer.state_dict(), "rng": torch.get_rng_state()},
-                   tmp / "optimizer.pt")
-        (tmp / "state.json").write_text(dump_json({"step": step, "tokens": tokens,
-                                                   "seconds": round(seconds, 2)}))
-    for old in _checkpoints(work_dir)[:-config.keep_checkpoints]:
-        shutil.rmtree(_checkpoint_dir(work_dir, old))
-
-
-def _resume(peft_model, optimizer, work_dir: Path) -> int | None:
-    import torch
-    from safetensors.torch import load_file
-
-    steps = _checkpoints(work_dir)
-    if not steps:
-        return None
-    folder = _checkpoint_dir(work_dir, steps[-1])
-    load_lora_state(peft_model, load_file(str(folder / "adapter.safetensors")))
-    saved = torch.load(folder / "optimizer.pt", weights_only=False)
-    optimizer.load_state_dict(saved["optimizer"])
-    torch.set_rng_state(saved["rng"])
-    return steps[-1]
-
-
-def _truncate_log(path: Path, step: int) -> None:
-    """Drop loss lines past `step` (written after the checkpoint a resumed run restarts from)."""
-    if not path.exists():
-        return
-    kept = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue                      # a line cut short when the run was killed
-        if entry.get("step", 0) <= step and entry.get("split") != "dev":
-            kept.append(line + "\n")
-    write_atomic(path, "".join(kept))
-
-
-def read_loss_log(path: Path) -> list[dict]:
-    entries = []
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
-        try:
-            entries.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return entries
-
-
-def _final_train_loss(path: Path, steps_per_epoch: int) -> float | None:
-    """Mean step loss over the last epoch's worth of steps."""
-    train_steps = [e for e in read_loss_log(path) if "split" not in e]
-    tail = train_steps[-max(1, steps_per_epoch):]
-    return sum(e["loss"] for e in tail) / len(tail) if tail else None
 
 
 # ----------------------------------------------------------------------------- export & verify

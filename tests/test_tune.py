@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+import checkpoints
 import corpus
 import tune
 
@@ -349,9 +350,9 @@ def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_p
     import dataclasses
     identity = lambda **change: {"config": dataclasses.asdict(tune.TrainConfig(**change)), "examples": 3,
                                  "data_sha256": "ab", "total_steps": 9}
-    tune._check_or_write_identity(tmp_path, identity())
-    tune._check_or_write_identity(tmp_path, identity(checkpoint_every=1, keep_checkpoints=5))
-    tune._check_or_write_identity(tmp_path, identity(pass_tokens=1024))   # e.g. after running out of memory
-    tune._check_or_write_identity(tmp_path, identity(pass_tokens=None))
+    checkpoints.check_or_write_identity(tmp_path, identity())
+    checkpoints.check_or_write_identity(tmp_path, identity(checkpoint_every=1, keep_checkpoints=5))
+    checkpoints.check_or_write_identity(tmp_path, identity(pass_tokens=1024))   # e.g. after running out of memory
+    checkpoints.check_or_write_identity(tmp_path, identity(pass_tokens=None))
     with pytest.raises(tune.TuneError, match="config.lr"):
-        tune._check_or_write_identity(tmp_path, identity(lr=1e-3))
+        checkpoints.check_or_write_identity(tmp_path, identity(lr=1e-3))

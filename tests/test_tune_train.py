@@ -17,6 +17,7 @@ pytest.importorskip("transformers")
 pytest.importorskip("peft")
 pytest.importorskip("gguf")
 
+import checkpoints  # noqa: E402
 import fetch  # noqa: E402
 import corpus as corpus_module  # noqa: E402  (`corpus` is the fixture below)
 import tune  # noqa: E402
@@ -111,7 +112,7 @@ def test_a_resumed_run_gives_the_same_weights_and_curve_as_one_that_never_stoppe
     a, b = tune.lora_state(straight_model), tune.lora_state(resumed_model)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     curve = lambda work: [(e["step"], e["lr"], e["loss"], e["tokens"])
-                          for e in tune.read_loss_log(work / "loss.jsonl")]
+                          for e in checkpoints.read_loss_log(work / "loss.jsonl")]
     assert curve(tmp_path / "a") == curve(tmp_path / "b") and len(curve(tmp_path / "b")) == 4
     assert len(list((tmp_path / "b" / "checkpoints").iterdir())) == config.keep_checkpoints
 
@@ -126,7 +127,7 @@ def test_capping_the_forward_passes_keeps_the_objective(base, corpus, tmp_path):
         model = tune.apply_lora(fresh_copy(base)[0], dataclasses.replace(config, pass_tokens=cap))
         tune.train(model, base[1], examples, [], dataclasses.replace(config, pass_tokens=cap),
                    tmp_path / str(cap), threads=1, log=lambda _: None)
-        runs[cap] = (tune.lora_state(model), tune.read_loss_log(tmp_path / str(cap) / "loss.jsonl"))
+        runs[cap] = (tune.lora_state(model), checkpoints.read_loss_log(tmp_path / str(cap) / "loss.jsonl"))
     (whole, whole_curve), (split, split_curve) = runs[None], runs[1]
     # Adam magnifies rounding in near-zero gradients (measured: 2e-4 at most, on weights up to 0.05)
     assert all(torch.allclose(whole[k], split[k], rtol=0, atol=1e-3) for k in whole)
@@ -169,7 +170,7 @@ def test_tune_method_writes_the_adapter_and_a_manifest_saying_where_it_came_from
     assert manifest["adapter_sha256"] == tune.sha256_file(adapter)
     assert manifest["corpus_manifest_sha256"] == tune.sha256_file(corpus / "manifest.json")
     assert manifest["hyperparameters"]["rank"] == 4 and manifest["precision"] == "fp32"
-    curve = [e for e in tune.read_loss_log(tmp_path / "work" / "loss.jsonl") if "split" not in e]
+    curve = [e for e in checkpoints.read_loss_log(tmp_path / "work" / "loss.jsonl") if "split" not in e]
     assert manifest["steps"] == len(curve) >= 1 and manifest["train_tokens"] == curve[-1]["tokens"]
     assert manifest["train_seconds"] > 0
     assert manifest["dev_loss"] > 0 and manifest["final_train_loss"] > 0

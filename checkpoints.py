@@ -1,0 +1,146 @@
+"""A training run's work folder (`mldt tune`): its identity, its checkpoints and its loss log.
+
+`train` in tune.py writes `config.json` (what the run optimizes: settings and a digest of the
+encoded data), `loss.jsonl` (one line per step, a dev line at the end) and
+`checkpoints/step-NNNNNN/` (LoRA tensors, optimizer and torch RNG state, and `state.json` with the
+step, tokens and seconds so far). This module reads and writes them. Every folder is written
+beside its final place and renamed, so a run killed at any moment leaves the last good checkpoint;
+a started-again run refuses a folder made with other settings or data. It knows nothing of peft:
+the LoRA tensors come in and go out as a {name: tensor} dict.
+"""
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+from corpus import TuneError, dump_json
+from fetch import write_atomic
+
+# Settings a resume may change: they do not change what is optimized (pass_tokens only how the
+# micro-batches are split for memory), so a run that ran out of memory can go on with a lower cap.
+BOOKKEEPING = ("checkpoint_every", "keep_checkpoints", "pass_tokens")
+
+
+@contextlib.contextmanager
+def staged_dir(final: Path, prefix: str):
+    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
+    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
+    try:
+        yield tmp
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
+
+
+def check_or_write_identity(work_dir: Path, identity: dict) -> None:
+    """Write `config.json`, or refuse (naming what differs) one that another run wrote."""
+    path = work_dir / "config.json"
+    if path.exists():
+        def weights_part(run: dict) -> dict:
+            return {**run, "config": {k: v for k, v in run["config"].items() if k not in BOOKKEEPING}}
+        old, identity = weights_part(json.loads(path.read_text(encoding="utf-8"))), weights_part(identity)
+        if old != identity:
+            differ = sorted(k for k in set(old) | set(identity) if old.get(k) != identity.get(k))
+            if "config" in differ:
+                differ.remove("config")
+                differ += sorted(f"config.{k}" for k in set(old["config"]) | set(identity["config"])
+                                 if old["config"].get(k) != identity["config"].get(k))
+            raise TuneError(f"{work_dir} holds a run with other settings or data ({', '.join(differ)}); "
+                            "use --fresh to start over or another work directory")
+        return
+    write_atomic(path, dump_json(identity))
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """What a run resumes from: the training state after `step` steps."""
+    step: int
+    tokens: int
+    seconds: float
+    lora: dict          # {peft name: tensor}
+    optimizer: dict     # the optimizer's state_dict
+    rng: object         # torch.get_rng_state()
+
+
+def _checkpoint_dir(work_dir: Path, step: int) -> Path:
+    return work_dir / "checkpoints" / f"step-{step:06d}"
+
+
+def _steps(work_dir: Path) -> list[int]:
+    folder = work_dir / "checkpoints"
+    if not folder.is_dir():
+        return []
+    return sorted(int(entry.name[5:]) for entry in folder.iterdir()
+                  if entry.name.startswith("step-") and (entry / "state.json").exists())
+
+
+def save_checkpoint(work_dir: Path, state: Checkpoint, keep: int) -> None:
+    """Write `state` as a new checkpoint folder and drop all but the last `keep`."""
+    import torch
+    from safetensors.torch import save_file
+
+    with staged_dir(_checkpoint_dir(work_dir, state.step), prefix=f".step-{state.step:06d}.") as tmp:
+        save_file(state.lora, str(tmp / "adapter.safetensors"))
+        torch.save({"optimizer": state.optimizer, "rng": state.rng}, tmp / "optimizer.pt")
+        (tmp / "state.json").write_text(dump_json({"step": state.step, "tokens": state.tokens,
+                                                   "seconds": round(state.seconds, 2)}))
+    for old in _steps(work_dir)[:-keep]:
+        shutil.rmtree(_checkpoint_dir(work_dir, old))
+
+
+def latest_checkpoint(work_dir: Path) -> Checkpoint | None:
+    """The last complete checkpoint in `work_dir`, or None when there is none."""
+    import torch
+    from safetensors.torch import load_file
+
+    steps = _steps(work_dir)
+    if not steps:
+        return None
+    folder = _checkpoint_dir(work_dir, steps[-1])
+    counts = json.loads((folder / "state.json").read_text(encoding="utf-8"))
+    saved = torch.load(folder / "optimizer.pt", weights_only=False)
+    return Checkpoint(counts["step"], counts["tokens"], counts["seconds"],
+                      load_file(str(folder / "adapter.safetensors")), saved["optimizer"], saved["rng"])
+
+
+def truncate_log(path: Path, step: int) -> None:
+    """Drop loss lines past `step` (written after the checkpoint a resumed run restarts from)."""
+    if not path.exists():
+        return
+    kept = []
+    for line in path.read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue                      # a line cut short when the run was killed
+        if entry.get("step", 0) <= step and entry.get("split") != "dev":
+            kept.append(line + "\n")
+    write_atomic(path, "".join(kept))
+
+
+def read_loss_log(path: Path) -> list[dict]:
+    """The loss curve's entries, skipping a line cut short by a kill."""
+    entries = []
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            entries.append(json.loads(line))
+        except json.JSONDecodeError:
+            continue
+    return entries
+
+
+def final_train_loss(path: Path, steps_per_epoch: int) -> float | None:
+    """Mean step loss over the last epoch's worth of steps."""
+    train_steps = [e for e in read_loss_log(path) if "split" not in e]
+    tail = train_steps[-max(1, steps_per_epoch):]
+    return sum(e["loss"] for e in tail) / len(tail) if tail else None
