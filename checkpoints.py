@@ -10,36 +10,17 @@ the LoRA tensors come in and go out as a {name: tensor} dict.
 """
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 from corpus import TuneError, dump_json
-from fetch import write_atomic
+from fetch import staged_dir, write_atomic
 
 # Settings a resume may change: they do not change what is optimized (pass_tokens only how the
 # micro-batches are split for memory), so a run that ran out of memory can go on with a lower cap.
 BOOKKEEPING = ("checkpoint_every", "keep_checkpoints", "pass_tokens")
-
-
-@contextlib.contextmanager
-def staged_dir(final: Path, prefix: str):
-    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
-    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
-    try:
-        yield tmp
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
 
 
 def check_or_write_identity(work_dir: Path, identity: dict) -> None:
@@ -63,11 +44,12 @@ def check_or_write_identity(work_dir: Path, identity: dict) -> None:
 
 @dataclass(frozen=True)
 class Checkpoint:
-    """What a run resumes from: the training state after `step` steps."""
+    """The training state after `step` steps, as saved and as resumed (`seconds` to 0.01 s; `rng`
+    is the CPU generator's state)."""
     step: int
     tokens: int
     seconds: float
-    lora: dict          # {peft name: tensor}
+    lora: dict          # {name: tensor}, as tune.lora_state gives
     optimizer: dict     # the optimizer's state_dict
     rng: object         # torch.get_rng_state()
 
@@ -76,7 +58,7 @@ def _checkpoint_dir(work_dir: Path, step: int) -> Path:
     return work_dir / "checkpoints" / f"step-{step:06d}"
 
 
-def _steps(work_dir: Path) -> list[int]:
+def _checkpoint_steps(work_dir: Path) -> list[int]:
     folder = work_dir / "checkpoints"
     if not folder.is_dir():
         return []
@@ -84,17 +66,18 @@ def _steps(work_dir: Path) -> list[int]:
                   if entry.name.startswith("step-") and (entry / "state.json").exists())
 
 
-def save_checkpoint(work_dir: Path, state: Checkpoint, keep: int) -> None:
-    """Write `state` as a new checkpoint folder and drop all but the last `keep`."""
+def save_checkpoint(work_dir: Path, checkpoint: Checkpoint, keep: int) -> None:
+    """Write `checkpoint` as a new checkpoint folder and drop all but the last `keep`."""
     import torch
     from safetensors.torch import save_file
 
-    with staged_dir(_checkpoint_dir(work_dir, state.step), prefix=f".step-{state.step:06d}.") as tmp:
-        save_file(state.lora, str(tmp / "adapter.safetensors"))
-        torch.save({"optimizer": state.optimizer, "rng": state.rng}, tmp / "optimizer.pt")
-        (tmp / "state.json").write_text(dump_json({"step": state.step, "tokens": state.tokens,
-                                                   "seconds": round(state.seconds, 2)}))
-    for old in _steps(work_dir)[:-keep]:
+    step = checkpoint.step
+    with staged_dir(_checkpoint_dir(work_dir, step), prefix=f".step-{step:06d}.") as tmp:
+        save_file(checkpoint.lora, str(tmp / "adapter.safetensors"))
+        torch.save({"optimizer": checkpoint.optimizer, "rng": checkpoint.rng}, tmp / "optimizer.pt")
+        (tmp / "state.json").write_text(dump_json({"step": step, "tokens": checkpoint.tokens,
+                                                   "seconds": round(checkpoint.seconds, 2)}))
+    for old in _checkpoint_steps(work_dir)[:-keep]:
         shutil.rmtree(_checkpoint_dir(work_dir, old))
 
 
@@ -103,7 +86,7 @@ def latest_checkpoint(work_dir: Path) -> Checkpoint | None:
     import torch
     from safetensors.torch import load_file
 
-    steps = _steps(work_dir)
+    steps = _checkpoint_steps(work_dir)
     if not steps:
         return None
     folder = _checkpoint_dir(work_dir, steps[-1])

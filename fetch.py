@@ -9,8 +9,10 @@ anything else of the kit is importable.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -80,6 +82,22 @@ def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def staged_dir(final: Path, prefix: str):
+    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
+    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
+    final.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
+    try:
+        yield tmp
+        if final.exists():
+            shutil.rmtree(final)
+        os.replace(tmp, final)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp)
 
 
 def verify(model: ModelFile, path: Path | None = None) -> str | None:

@@ -38,7 +38,7 @@ from typing import Callable, Sequence
 import checkpoints
 from corpus import (CORPUS_DIR, CORPUS_METHODS, ROOT, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
-from fetch import write_atomic
+from fetch import staged_dir, write_atomic
 
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"
@@ -93,8 +93,8 @@ class TrainConfig:
             problems.append(f"dropout must be in [0, 1) (got {self.dropout})")
         if self.lr <= 0 or self.epochs <= 0:
             problems.append("lr and epochs must be positive")
-        if self.batch_size < 1 or self.grad_accum < 1 or self.checkpoint_every < 1:
-            problems.append("batch_size, grad_accum and checkpoint_every must be >= 1")
+        if min(self.batch_size, self.grad_accum, self.checkpoint_every, self.keep_checkpoints) < 1:
+            problems.append("batch_size, grad_accum, checkpoint_every and keep_checkpoints must be >= 1")
         if self.pass_tokens is not None and self.pass_tokens < 1:
             problems.append(f"pass_tokens must be >= 1 or unset (got {self.pass_tokens})")
         if self.max_len < 8:
@@ -217,7 +217,7 @@ def _base_sha256(base: str, path: Path) -> str:
 def _save_base(model, tokenizer, folder: Path) -> None:
     from safetensors.torch import save_file
 
-    with checkpoints.staged_dir(folder, prefix=f".{folder.name}.") as tmp:
+    with staged_dir(folder, prefix=f".{folder.name}.") as tmp:
         # transformers refuses save_pretrained on a model read from GGUF; the weights are plain
         # float32, so write them and the config directly (the tied output layer is the embedding).
         state = model.state_dict()
@@ -447,6 +447,7 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
         torch.set_rng_state(saved.rng)
         step, tokens_done, seconds_before = saved.step, saved.tokens, saved.seconds
         resumed_from = step
+        del saved                         # its LoRA tensors are a copy of the model's
         log(f"resuming from step {step} of {total_steps}")
     checkpoints.truncate_log(work_dir / "loss.jsonl", step)
     last = total_steps if max_steps is None else min(total_steps, step + max_steps)
@@ -484,9 +485,9 @@ def train(peft_model, tokenizer, train_examples: list[dict], dev_examples: list[
                                        "tokens": tokens_done, "seconds": round(elapsed, 2)}) + "\n")
             loss_log.flush()
             if step % config.checkpoint_every == 0 or step == last:
-                state = checkpoints.Checkpoint(step, tokens_done, elapsed, lora_state(peft_model),
-                                               optimizer.state_dict(), torch.get_rng_state())
-                checkpoints.save_checkpoint(work_dir, state, config.keep_checkpoints)
+                checkpoint = checkpoints.Checkpoint(step, tokens_done, elapsed, lora_state(peft_model),
+                                                    optimizer.state_dict(), torch.get_rng_state())
+                checkpoints.save_checkpoint(work_dir, checkpoint, config.keep_checkpoints)
             if step % max(1, steps_per_epoch // 4) == 0 or step == last:
                 log(f"step {step}/{total_steps} loss {loss_total / n_targets:.4f} "
                     f"lr {lr:.2e} {tokens_done / max(elapsed, 1e-9):.0f} tok/s")

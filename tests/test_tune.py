@@ -1,4 +1,4 @@
-"""tune.py and lora_gguf.py without the training stack: corpus, splits, schedule, GGUF adapter files.
+"""tune.py, checkpoints.py and lora_gguf.py without the training stack: corpus, splits, schedule, GGUF adapter files.
 
 The GGUF tests need the `gguf` package (the [train] extra) and skip without it; the corpus tests
 need the planners (mldt.py), the executor (sim.py) and the scripted backend (llm.py)."""
@@ -225,6 +225,7 @@ def test_schedule_warms_up_then_decays_by_cosine_to_zero():
 @pytest.mark.parametrize("change, message", [
     ({"rank": 0}, "rank"), ({"dropout": 1.0}, "dropout"), ({"precision": "fp16"}, "precision"),
     ({"max_len": 4}, "max_len"), ({"grad_accum": 0}, "grad_accum"), ({"pass_tokens": 0}, "pass_tokens"),
+    ({"keep_checkpoints": 0}, "keep_checkpoints"),
 ])
 def test_bad_training_settings_are_named(change, message):
     with pytest.raises(tune.TuneError, match=message):
@@ -344,6 +345,24 @@ def test_a_capped_micro_batch_is_split_into_passes_within_the_cap_keeping_every_
         passes = tune.forward_passes([0, 1, 2, 3, 4], lengths, cap)
         assert [i for part in passes for i in part] == [0, 1, 2, 3, 4]
         assert all(len(p) == 1 or len(p) * max(lengths[i] for i in p) <= cap for p in passes)
+
+
+def test_checkpoints_round_trip_keep_the_last_ones_and_ignore_a_half_written_folder(tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    assert checkpoints.latest_checkpoint(tmp_path) is None
+    for step in (1, 2, 3):
+        lora = {"a": torch.full((2, 3), float(step)), "b": torch.arange(4.0) * step}
+        checkpoints.save_checkpoint(tmp_path, checkpoints.Checkpoint(
+            step, 100 * step, step + 0.123, lora, {"state": {}, "param_groups": []}, torch.get_rng_state()),
+            keep=2)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step-000002", "step-000003"]
+    (tmp_path / "checkpoints" / "step-000009").mkdir()        # killed before its state.json was written
+    saved = checkpoints.latest_checkpoint(tmp_path)
+    assert (saved.step, saved.tokens, saved.seconds) == (3, 300, 3.12)
+    assert torch.equal(saved.lora["a"], torch.full((2, 3), 3.0))
+    assert torch.equal(saved.lora["b"], torch.arange(4.0) * 3)
+    assert torch.equal(saved.rng, torch.get_rng_state())
 
 
 def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_path):
