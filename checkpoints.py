@@ -96,30 +96,27 @@ def latest_checkpoint(work_dir: Path) -> Checkpoint | None:
                       load_file(str(folder / "adapter.safetensors")), saved["optimizer"], saved["rng"])
 
 
+def _log_lines(path: Path):
+    """(line, entry) for each whole line of a loss log; a line cut short by a kill is skipped."""
+    for line in Path(path).read_text(encoding="utf-8").splitlines():
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        yield line, entry
+
+
 def truncate_log(path: Path, step: int) -> None:
     """Drop loss lines past `step` (written after the checkpoint a resumed run restarts from)."""
     if not path.exists():
         return
-    kept = []
-    for line in path.read_text(encoding="utf-8").splitlines():
-        try:
-            entry = json.loads(line)
-        except json.JSONDecodeError:
-            continue                      # a line cut short when the run was killed
-        if entry.get("step", 0) <= step and entry.get("split") != "dev":
-            kept.append(line + "\n")
-    write_atomic(path, "".join(kept))
+    write_atomic(path, "".join(line + "\n" for line, entry in _log_lines(path)
+                               if entry.get("step", 0) <= step and entry.get("split") != "dev"))
 
 
 def read_loss_log(path: Path) -> list[dict]:
     """The loss curve's entries, skipping a line cut short by a kill."""
-    entries = []
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
-        try:
-            entries.append(json.loads(line))
-        except json.JSONDecodeError:
-            continue
-    return entries
+    return [entry for _, entry in _log_lines(path)]
 
 
 def final_train_loss(path: Path, steps_per_epoch: int) -> float | None:
