@@ -16,7 +16,9 @@ those two go to results/bench/eval_requests.json (`--no-prefill` skips them).
 
 computes the same per-task figures, without the model, from the records of the live run (many more
 tasks than a bench run can afford), into results/bench/eval_live.json. Model time is each
-completion's time when it was computed, also for calls a run answered from the transcript.
+completion's time when it was computed, also for calls a run answered from the transcript. For each
+run it also estimates the hours still to run on this machine: the tasks a set has not yet done
+times that set's mean seconds per task so far (a set with no records yet is not counted).
 """
 from __future__ import annotations
 
@@ -64,7 +66,9 @@ def method_entry(rows: dict) -> dict:
     count = sum(r["tasks"] for r in rows.values())
     return {"datasets": rows, "seconds_per_task": total_task / count,
             "model_share": total_model / total_task if total_task else 0.0,
-            "projected_hours_for_400_tasks": 400 * total_task / count / 3600}
+            "projected_hours_for_400_tasks": 400 * total_task / count / 3600,
+            **({"hours_left": sum(r["seconds_left"] for r in rows.values()) / 3600}
+               if all("seconds_left" in r for r in rows.values()) else {})}
 
 
 def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluate.DATASETS) -> dict:
@@ -86,11 +90,15 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
 def from_runs(root: Path) -> dict:
     """The same figures from the run directories under `root` (the live run's), one entry per run
     name; model time as `dataset_row` counts it."""
+    import datagen
     grouped: dict = {}
     for run_dir in evaluate.find_runs(root):
         _, records = evaluate.load_run(run_dir)
         if records:
-            grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = dataset_row(records)
+            row = dataset_row(records)
+            row["tasks_in_set"] = len(datagen.load_tasks(run_dir.name))
+            row["seconds_left"] = max(row["tasks_in_set"] - row["tasks"], 0) * row["seconds_per_task"]
+            grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = row
     return {"runs": str(root.relative_to(evaluate.ROOT)) if root.is_relative_to(evaluate.ROOT) else root.name,
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "methods": {name: method_entry(rows) for name, rows in sorted(grouped.items())}}
@@ -155,7 +163,8 @@ def print_table(results: dict) -> None:
                   f"{row['kit_seconds_per_task']:8.3f} {100 * row['model_share']:8.1f} {row['calls_per_task']:6.1f} "
                   f"{row['tokens_in_per_task']:7.0f}")
         print(f"{method:<34} {'(all, per task)':<16} {entry['seconds_per_task']:8.3f}   model share "
-              f"{100 * entry['model_share']:.1f} %, ~{entry['projected_hours_for_400_tasks']:.2f} h for 400 tasks")
+              f"{100 * entry['model_share']:.1f} %, ~{entry['projected_hours_for_400_tasks']:.2f} h for 400 tasks"
+              + (f", ~{entry['hours_left']:.2f} h left" if "hours_left" in entry else ""))
 
 
 def main(argv=None) -> int:

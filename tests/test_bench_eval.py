@@ -1,0 +1,41 @@
+"""bench/bench_eval.py --from-runs: per-task figures and the hours still to run, from run records."""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+import evaluate
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="module")
+def bench_eval():
+    spec = importlib.util.spec_from_file_location("bench_eval", ROOT / "bench" / "bench_eval.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_from_runs_estimates_the_tasks_left_from_each_sets_mean(tmp_path, bench_eval):
+    for dataset, limit in (("indistribution", 2), ("longtasks", 3)):
+        evaluate.evaluate_dataset(dataset, "oracle", None, tmp_path / "oracle-run" / dataset,
+                                  limit=limit, progress=False)
+    entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
+    rows = entry["datasets"]
+    assert [rows[d]["tasks"] for d in ("indistribution", "longtasks")] == [2, 3]
+    assert all(row["tasks_in_set"] == 100 for row in rows.values())
+    for dataset, left in (("indistribution", 98), ("longtasks", 97)):
+        assert rows[dataset]["seconds_left"] == pytest.approx(left * rows[dataset]["seconds_per_task"])
+    assert entry["hours_left"] == pytest.approx(sum(r["seconds_left"] for r in rows.values()) / 3600)
+    assert entry["hours_left"] > 0
+
+
+def test_a_finished_set_has_nothing_left(tmp_path, bench_eval):
+    evaluate.evaluate_dataset("indistribution", "oracle", None, tmp_path / "oracle-run" / "indistribution",
+                              progress=False)
+    entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
+    assert entry["datasets"]["indistribution"]["tasks"] == 100
+    assert entry["hours_left"] == 0
