@@ -17,8 +17,9 @@ those two go to results/bench/eval_requests.json (`--no-prefill` skips them).
 computes the same per-task figures, without the model, from the records of the live run (many more
 tasks than a bench run can afford), into results/bench/eval_live.json. Model time is each
 completion's time when it was computed, also for calls a run answered from the transcript. For each
-run it also estimates the hours still to run on this machine: the tasks a set has not yet done
-times that set's mean seconds per task so far (a set with no records yet is not counted).
+run it also estimates the hours still to run on this machine: the tasks of a set's 100 (datagen.
+TEST_SIZE) not yet done times that set's mean seconds per task so far (a set with no records yet
+is not counted).
 """
 from __future__ import annotations
 
@@ -66,9 +67,7 @@ def method_entry(rows: dict) -> dict:
     count = sum(r["tasks"] for r in rows.values())
     return {"datasets": rows, "seconds_per_task": total_task / count,
             "model_share": total_model / total_task if total_task else 0.0,
-            "projected_hours_for_400_tasks": 400 * total_task / count / 3600,
-            **({"hours_left": sum(r["seconds_left"] for r in rows.values()) / 3600}
-               if all("seconds_left" in r for r in rows.values()) else {})}
+            "projected_hours_for_400_tasks": 400 * total_task / count / 3600}
 
 
 def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluate.DATASETS) -> dict:
@@ -89,19 +88,23 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
 
 def from_runs(root: Path) -> dict:
     """The same figures from the run directories under `root` (the live run's), one entry per run
-    name; model time as `dataset_row` counts it."""
+    name; model time as `dataset_row` counts it, and the hours left to finish each set's
+    datagen.TEST_SIZE test tasks at its mean time per task so far."""
     import datagen
     grouped: dict = {}
     for run_dir in evaluate.find_runs(root):
         _, records = evaluate.load_run(run_dir)
         if records:
             row = dataset_row(records)
-            row["tasks_in_set"] = len(datagen.load_tasks(run_dir.name))
-            row["seconds_left"] = max(row["tasks_in_set"] - row["tasks"], 0) * row["seconds_per_task"]
+            row["seconds_left"] = max(datagen.TEST_SIZE - row["tasks"], 0) * row["seconds_per_task"]
             grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = row
+    methods = {}
+    for name, rows in sorted(grouped.items()):
+        methods[name] = method_entry(rows)
+        methods[name]["hours_left"] = sum(r["seconds_left"] for r in rows.values()) / 3600
     return {"runs": str(root.relative_to(evaluate.ROOT)) if root.is_relative_to(evaluate.ROOT) else root.name,
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
-            "methods": {name: method_entry(rows) for name, rows in sorted(grouped.items())}}
+            "methods": methods}
 
 
 def shared_prefix(a: list[int], b: list[int]) -> int:

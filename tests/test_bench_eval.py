@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+import datagen
 import evaluate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -26,7 +27,8 @@ def test_from_runs_estimates_the_tasks_left_from_each_sets_mean(tmp_path, bench_
     entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
     rows = entry["datasets"]
     assert [rows[d]["tasks"] for d in ("indistribution", "longtasks")] == [2, 3]
-    assert all(row["tasks_in_set"] == 100 for row in rows.values())
+    # the estimate counts each set as datagen.TEST_SIZE tasks: every shipped test set has that many
+    assert all(len(datagen.load_tasks(d)) == datagen.TEST_SIZE == 100 for d in datagen.DATASETS)
     for dataset, left in (("indistribution", 98), ("longtasks", 97)):
         assert rows[dataset]["seconds_left"] == pytest.approx(left * rows[dataset]["seconds_per_task"])
     assert entry["hours_left"] == pytest.approx(sum(r["seconds_left"] for r in rows.values()) / 3600)
