@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
+import select
 import sys
 
 # evaluate.py also registers `report` and `reproduce` (from reproduce.py).
@@ -35,7 +37,27 @@ def main(argv: list[str] | None = None) -> int:
     if not getattr(args, "run", None):
         parser.print_help()
         return 2
-    return int(args.run(args) or 0)
+    try:
+        return int(args.run(args) or 0)
+    except BrokenPipeError:
+        if not _stdout_reader_gone():
+            raise                   # a socket or a child's pipe broke: a real error, keep the traceback
+        # The reader of our stdout left early (`mldt ... | head`): stop quietly, as a C tool killed
+        # by SIGPIPE would, and point stdout at devnull so the flush at exit cannot raise again.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + 13             # SIGPIPE's number on Linux and macOS
+
+
+def _stdout_reader_gone() -> bool:
+    """True when stdout is a pipe or socket whose reading end is closed (poll reports an error)."""
+    if not hasattr(select, "poll"):  # Windows: cannot tell, so do not hide the error
+        return False
+    try:
+        poller = select.poll()
+        poller.register(sys.stdout.fileno(), select.POLLOUT)
+        return any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0))
+    except (OSError, ValueError):    # stdout closed or not a real file descriptor
+        return False
 
 
 if __name__ == "__main__":

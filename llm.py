@@ -755,6 +755,10 @@ def _cmd_complete(args) -> int:
 
 
 def _cmd_transcripts(args) -> int:
+    if not Path(args.file).is_file():   # TranscriptStore would read a missing file as an empty store
+        print(f"error: {args.file}: no such transcript file; the shipped stores are "
+              f"data/transcripts/*.jsonl.gz", file=sys.stderr)
+        return 1
     try:
         store = TranscriptStore(args.file)
         identities = store.identities()

@@ -91,6 +91,20 @@ def test_record_then_replay_gives_the_same_completions(tmp_path):
     assert [line["text"] for line in lines[1:]] == [c.text for c in recorded]
 
 
+def test_transcripts_command_summarises_a_store_and_refuses_a_missing_file(tmp_path, capsys):
+    import cli
+    path = tmp_path / "t.jsonl.gz"
+    _record_some(path, 3)
+    assert cli.main(["transcripts", str(path)]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"{path}: 3 completions, 1 backend(s)\n")
+    assert '"kind": "scripted"' in out
+    assert cli.main(["transcripts", str(tmp_path / "typo.jsonl.gz")]) == 1
+    captured = capsys.readouterr()
+    assert "no such transcript file" in captured.err and captured.out == ""
+    assert not (tmp_path / "typo.jsonl.gz").exists()
+
+
 def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     _record_some(path, 2)
