@@ -15,13 +15,15 @@ sys.path.insert(0, str(ROOT))
 
 import cli  # noqa: E402
 
+PRINT_PROMPTS = [sys.executable, "-m", "cli", "prompts", "--method", "react", "--demos", "3"]
+
 
 def test_closed_stdout_ends_quietly_with_sigpipe_status():
     read_end, write_end = os.pipe()
     os.close(read_end)              # the reader is gone before the first line is printed
     try:
-        proc = subprocess.run([sys.executable, "-m", "cli", "prompts", "--method", "react", "--demos", "3"],
-                              cwd=ROOT, stdout=write_end, stderr=subprocess.PIPE, text=True, timeout=300)
+        proc = subprocess.run(PRINT_PROMPTS, cwd=ROOT, stdout=write_end, stderr=subprocess.PIPE,
+                              text=True, timeout=300)
     finally:
         os.close(write_end)
     assert proc.returncode == 141, proc.stderr
@@ -30,8 +32,7 @@ def test_closed_stdout_ends_quietly_with_sigpipe_status():
 
 
 def test_open_stdout_prints_in_full():
-    proc = subprocess.run([sys.executable, "-m", "cli", "prompts", "--method", "react", "--demos", "3"],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(PRINT_PROMPTS, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.startswith("===== react prompt =====")
 
