@@ -185,3 +185,22 @@ def test_report_renders_in_headless_chromium(built, tmp_path):
             coloured += max(r, g, b) - min(r, g, b) > 60  # the bars of the figures
     assert dark > 500, "the page rendered without text"
     assert coloured > 200, "the page rendered without coloured bars"
+
+
+def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
+    """A retrained adapter kept beside the old one under the same file name: each keeps its own row,
+    labelled by its checksum, instead of one run hiding the other."""
+    tasks = [tiny_task(i, "indistribution") for i in range(3)]
+    dirs = []
+    for sha, broken in (("a" * 64, {"t001"}), ("b" * 64, set())):
+        backend = reference_backend(tasks, broken=broken)
+        backend._identity = {"kind": "scripted", "adapter": "smollm2-135m-embodied.gguf", "adapter_sha256": sha}
+        dirs.append(tmp_path / sha[0])
+        evaluate.run(tasks, mldt.make_planner("embodied"), backend, dirs[-1], SETTINGS, progress=False)
+    cells = report.gather(dirs)
+    labels = sorted(label for _, label in cells)
+    assert labels == ["scripted, +smollm2-135m-embodied, N=0, adapter aaaaaaaa",
+                      "scripted, +smollm2-135m-embodied, N=0, adapter bbbbbbbb"]
+    assert [len(cells[("embodied", label)]["indistribution"]["records"]) for label in labels] == [3, 3]
+    alone = report.gather(dirs[:1])
+    assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
