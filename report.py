@@ -66,12 +66,13 @@ def _adapter_sha256(manifest: dict) -> str | None:
 def gather(run_dirs: Sequence[str | os.PathLike]) -> dict:
     """{(method, config): {dataset: {"records", "manifest", "dir"}}}; where two run directories hold
     the same cell, the one with more records wins (a note says so). Two adapters of one file name
-    (a retrained one kept elsewhere) are told apart by their sha256's first 8 digits in the label."""
+    (a retrained one kept elsewhere) are told apart by their sha256's first 8 digits in the label;
+    so a row's label depends on which other runs are gathered with it."""
     runs = [(run_dir, *evaluate.load_run(run_dir)) for run_dir in run_dirs]
     adapters: dict[tuple, set] = {}
     for _, manifest, _ in runs:
         key = (manifest["planner"]["name"], config_label(manifest))
-        adapters.setdefault(key, set()).add(_adapter_sha256(manifest))
+        adapters.setdefault(key, set()).update(filter(None, [_adapter_sha256(manifest)]))
     cells: dict = {}
     for run_dir, manifest, records in runs:
         dataset = manifest["settings"].get("dataset") or (records[0]["dataset"] if records else "?")

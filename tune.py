@@ -57,12 +57,12 @@ class TrainConfig:
     few percent of each, and the f16 adapter stays at 4.6 MB. The corpora hold 1-2.5 M tokens per
     epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of
     the 1,800 training tasks per method (the same number of tasks for every method, as the paper)
-    and one epoch instead of ten (0.2-0.6 M tokens, 40-120 min per adapter), with a higher lr
-    (3e-4, common for LoRA on small models) and batch 16 for more optimizer steps (4 for the methods
-    with about one example per task, METHOD_DEFAULTS). The answers are
-    short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by step 12 of 180
-    (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len
-    2048 SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would;
+    and one epoch (two for Embodied) instead of ten (0.2-0.6 M tokens per epoch, 40-120 min per
+    adapter and epoch), with a higher lr (3e-4, common for LoRA on small models) and batch 16 for
+    more optimizer steps (4 for the methods with about one example per task, METHOD_DEFAULTS). The
+    answers are short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by
+    step 12 of 180 (the loss curve `mldt tune` writes, results/tune/mldt/loss.jsonl). max_len 2048
+    SmolLM2 tokens keeps the long ReAct histories whole instead of truncating them as 1200 would;
     pass_tokens 2048 runs a batch of long examples as several forward passes, which is faster and
     needs about a third of the memory (see forward_passes)."""
     rank: int = 8
@@ -108,7 +108,7 @@ class TrainConfig:
 # Embodied and ReAct have one example per task and MLDT-task about 1.3, so one epoch over 300 tasks
 # at an effective batch of 16 gave them 19-25 optimizer steps against MLDT's 180: their first
 # adapters still wrote one endless line or repeated a comment (README, "Fine-tuning"). An effective
-# batch of 4 gives them 75-100 steps for the same tokens and time. Embodied still fell short at one
+# batch of 4 gives them 75-95 steps for the same tokens and time. Embodied still fell short at one
 # epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 -> 0.040) gave it its first
 # successes (README, "More epochs, measured for Embodied"), so it trains for two.
 METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1, "epochs": 2.0}, "react": {"grad_accum": 1},

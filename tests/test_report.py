@@ -201,6 +201,10 @@ def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
     labels = sorted(label for _, label in cells)
     assert labels == ["scripted, +smollm2-135m-embodied, N=0, adapter aaaaaaaa",
                       "scripted, +smollm2-135m-embodied, N=0, adapter bbbbbbbb"]
-    assert [len(cells[("embodied", label)]["indistribution"]["records"]) for label in labels] == [3, 3]
+    rows = [cells[("embodied", label)]["indistribution"]["records"] for label in labels]
+    assert [len(r) for r in rows] == [3, 3]
+    assert [evaluate.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
     alone = report.gather(dirs[:1])
     assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
+    (dirs[1] / "manifest.json").write_text((dirs[1] / "manifest.json").read_text().replace("b" * 64, ""))
+    assert len(report.gather(dirs)) == 1        # a run without a checksum is not a second adapter
