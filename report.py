@@ -59,26 +59,24 @@ def config_label(manifest: dict) -> str:
     return ", ".join(parts)
 
 
-def _adapter_sha256(manifest: dict) -> str | None:
-    return manifest["backend"].get("adapter_sha256")
-
-
 def gather(run_dirs: Sequence[str | os.PathLike]) -> dict:
     """{(method, config): {dataset: {"records", "manifest", "dir"}}}; where two run directories hold
     the same cell, the one with more records wins (a note says so). Two adapters of one file name
     (a retrained one kept elsewhere) are told apart by their sha256's first 8 digits in the label;
     so a row's label depends on which other runs are gathered with it."""
-    runs = [(run_dir, *evaluate.load_run(run_dir)) for run_dir in run_dirs]
-    adapters: dict[tuple, set] = {}
-    for _, manifest, _ in runs:
+    runs, adapters = [], {}
+    for run_dir in run_dirs:
+        manifest, records = evaluate.load_run(run_dir)
         key = (manifest["planner"]["name"], config_label(manifest))
-        adapters.setdefault(key, set()).update(filter(None, [_adapter_sha256(manifest)]))
+        sha = manifest["backend"].get("adapter_sha256")
+        runs.append((run_dir, manifest, records, key, sha))
+        if sha:
+            adapters.setdefault(key, set()).add(sha)
     cells: dict = {}
-    for run_dir, manifest, records in runs:
+    for run_dir, manifest, records, key, sha in runs:
         dataset = manifest["settings"].get("dataset") or (records[0]["dataset"] if records else "?")
-        method, label = key = (manifest["planner"]["name"], config_label(manifest))
-        if len(adapters[key]) > 1 and _adapter_sha256(manifest):
-            key = (method, f"{label}, adapter {_adapter_sha256(manifest)[:8]}")
+        if sha and len(adapters[key]) > 1:
+            key = (key[0], f"{key[1]}, adapter {sha[:8]}")
         old = cells.setdefault(key, {}).get(dataset)
         if old is not None:
             keep = old if len(old["records"]) >= len(records) else None
