@@ -89,7 +89,8 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
 def from_runs(root: Path) -> dict:
     """The same figures from the run directories under `root` (the live run's), one entry per run
     name; model time as `dataset_row` counts it, and the hours left to finish each set's
-    datagen.TEST_SIZE test tasks at its mean time per task so far."""
+    datagen.TEST_SIZE test tasks at its mean time per task so far (a set not started yet at the
+    run's mean over the sets it has)."""
     import datagen
     grouped: dict = {}
     for run_dir in evaluate.find_runs(root):
@@ -100,8 +101,11 @@ def from_runs(root: Path) -> dict:
             grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = row
     methods = {}
     for name, rows in sorted(grouped.items()):
-        methods[name] = method_entry(rows)
-        methods[name]["hours_left"] = sum(r["seconds_left"] for r in rows.values()) / 3600
+        entry = methods[name] = method_entry(rows)
+        # a set with no records yet is estimated at the run's mean over the sets it has
+        entry["unstarted_sets"] = [d for d in evaluate.DATASETS if d not in rows]
+        unstarted_s = len(entry["unstarted_sets"]) * datagen.TEST_SIZE * entry["seconds_per_task"]
+        entry["hours_left"] = (sum(r["seconds_left"] for r in rows.values()) + unstarted_s) / 3600
     return {"runs": str(root.relative_to(evaluate.ROOT)) if root.is_relative_to(evaluate.ROOT) else root.name,
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "methods": methods}
@@ -167,7 +171,8 @@ def print_table(results: dict) -> None:
                   f"{row['tokens_in_per_task']:7.0f}")
         print(f"{method:<34} {'(all, per task)':<16} {entry['seconds_per_task']:8.3f}   model share "
               f"{100 * entry['model_share']:.1f} %, ~{entry['projected_hours_for_400_tasks']:.2f} h for 400 tasks"
-              + (f", ~{entry['hours_left']:.2f} h left" if "hours_left" in entry else ""))
+              + (f", ~{entry['hours_left']:.2f} h left" if "hours_left" in entry else "")
+              + (f" (not started: {', '.join(entry['unstarted_sets'])})" if entry.get("unstarted_sets") else ""))
 
 
 def main(argv=None) -> int:
