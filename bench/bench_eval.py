@@ -102,7 +102,6 @@ def from_runs(root: Path) -> dict:
     methods = {}
     for name, rows in sorted(grouped.items()):
         entry = methods[name] = method_entry(rows)
-        # a set with no records yet is estimated at the run's mean over the sets it has
         entry["unstarted_sets"] = [d for d in evaluate.DATASETS if d not in rows]
         unstarted_s = len(entry["unstarted_sets"]) * datagen.TEST_SIZE * entry["seconds_per_task"]
         entry["hours_left"] = (sum(r["seconds_left"] for r in rows.values()) + unstarted_s) / 3600
