@@ -110,8 +110,11 @@ class TrainConfig:
 # adapters still wrote one endless line or repeated a comment (README, "Fine-tuning"). An effective
 # batch of 4 gives them 75-95 steps for the same tokens and time. Embodied still fell short at one
 # epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 -> 0.040) gave it its first
-# successes (README, "More epochs, measured for Embodied"), so it trains for two.
-METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1, "epochs": 2.0}, "react": {"grad_accum": 1},
+# successes (README, "More epochs, measured for Embodied"), so it trains for two. So does ReAct:
+# at one epoch its comments looped to the context limit on a third of the tasks; two epochs (dev
+# loss 0.059 -> 0.020) cut that and lifted its SR on the first 12 tasks per set (README, "More epochs").
+METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1, "epochs": 2.0},
+                                    "react": {"grad_accum": 1, "epochs": 2.0},
                                     "mldt-task": {"grad_accum": 1}}
 
 

@@ -235,7 +235,8 @@ def test_bad_training_settings_are_named(change, message):
 def test_a_method_takes_its_own_defaults_under_the_settings_given():
     assert tune.config_for("mldt").grad_accum == 4
     assert tune.config_for("react").grad_accum == 1 and tune.config_for("embodied").grad_accum == 1
-    assert tune.config_for("embodied").epochs == 2.0 and tune.config_for("react").epochs == 1.0
+    assert tune.config_for("embodied").epochs == 2.0 and tune.config_for("react").epochs == 2.0
+    assert tune.config_for("mldt").epochs == 1.0 and tune.config_for("mldt-task").epochs == 1.0
     assert tune.config_for("embodied", epochs=1.0).epochs == 1.0
     assert tune.config_for("react", grad_accum=2, rank=None).grad_accum == 2
     assert tune.config_for("react", rank=None).rank == tune.TrainConfig().rank
