@@ -57,7 +57,7 @@ class TrainConfig:
     few percent of each, and the f16 adapter stays at 4.6 MB. The corpora hold 1-2.5 M tokens per
     epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of
     the 1,800 training tasks per method (the same number of tasks for every method, as the paper)
-    and one epoch (two for Embodied) instead of ten (0.2-0.6 M tokens per epoch, 40-120 min per
+    and one epoch (two for Embodied and ReAct) instead of ten (0.2-0.6 M tokens per epoch, 40-120 min per
     adapter and epoch), with a higher lr (3e-4, common for LoRA on small models) and batch 16 for
     more optimizer steps (4 for the methods with about one example per task, METHOD_DEFAULTS). The
     answers are short and formulaic: training the MLDT adapter, the loss fell from 1.3 to 0.63 by
@@ -79,7 +79,7 @@ class TrainConfig:
     precision: str = "auto"          # auto (bf16 where the CPU has bf16 units), bf16, fp32
     max_tasks: int | None = 300      # a seeded sample of whole training tasks (None: all 1,800)
     dev_tasks: int | None = 50       # dev loss over a seeded sample of dev tasks (None: all)
-    checkpoint_every: int = 5        # optimizer steps (an Embodied or ReAct epoch is only ~19 steps)
+    checkpoint_every: int = 5        # optimizer steps (an Embodied or ReAct epoch is 75 steps at batch 4)
     keep_checkpoints: int = 2
     pass_tokens: int | None = 2048   # rows x padded length per forward pass (None: the whole batch)
 
@@ -112,7 +112,8 @@ class TrainConfig:
 # epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 -> 0.040) gave it its first
 # successes (README, "More epochs, measured for Embodied"), so it trains for two. So does ReAct:
 # at one epoch its comments looped to the context limit on a third of the tasks; two epochs (dev
-# loss 0.059 -> 0.020) cut that and lifted its SR on the first 12 tasks per set (README, "More epochs").
+# loss 0.059 -> 0.020) made the loops rare and raised its SR from 2 to 9 of the 62 test tasks both
+# adapters ran (README, "More epochs, measured for ReAct").
 METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1, "epochs": 2.0},
                                     "react": {"grad_accum": 1, "epochs": 2.0},
                                     "mldt-task": {"grad_accum": 1}}

@@ -253,6 +253,7 @@ def test_the_tune_command_gives_each_method_its_settings(monkeypatch):
     assert {config.lr for config in seen.values()} == {1e-3}
     assert all(config.pass_tokens is None for config in seen.values())
     assert seen["mldt"].grad_accum == 4 and seen["mldt-task"].grad_accum == 1
+    assert seen["react"].epochs == 2.0 and seen["mldt"].epochs == 1.0
 
 
 def _parser():
