@@ -55,7 +55,7 @@ class TrainConfig:
     cosine, warmup 0.03, batch 32-128, max length 1200. Here (135M, 2 CPU cores) the defaults keep
     alpha/r = 2 but use r=8: a 135M model's projections are 576-1536 wide, so r=8 already adapts a
     few percent of each, and the f16 adapter stays at 4.6 MB. The corpora hold 1-2.5 M tokens per
-    epoch, which float32 on one core (56-97 tok/s, bench/bench_tune.py) cannot afford, so 300 of
+    epoch, which float32 on 2 threads (53-83 tok/s, bench/bench_tune.py) cannot afford, so 300 of
     the 1,800 training tasks per method (the same number of tasks for every method, as the paper)
     and one epoch (two for Embodied and ReAct) instead of ten (0.2-0.6 M tokens per epoch, 40-120 min per
     adapter and epoch), with a higher lr (3e-4, common for LoRA on small models) and batch 16 for
