@@ -396,7 +396,8 @@ def leaderboard_html(rows: Sequence[dict], title: str) -> str:
 def load_dataset(spec: str, split: str = "test") -> list:
     """Tasks of one dataset, a comma-separated list of them, or `all` (the four test sets)."""
     import datagen
-    names = list(datagen.DATASETS) if spec == "all" else [n.strip() for n in spec.split(",") if n.strip()]
+    names = list(datagen.DATASETS) if spec == "all" else list(dict.fromkeys(n.strip() for n in spec.split(",")
+                                                                               if n.strip()))
     unknown = [n for n in names if n not in datagen.DATASETS]
     if unknown or not names:
         raise GradeError(f"unknown dataset {', '.join(unknown) or spec!r}; choose from "
@@ -419,9 +420,10 @@ def grade_file(path: str | os.PathLike, tasks: Sequence, method: str | None = No
 
 
 def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathLike, method: str | None = None,
-                 rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS) -> list[dict]:
+                 rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS) -> tuple[list[dict], list[str]]:
     """Grade every `*.jsonl` file in `folder` (not its subfolders), write each report and the
-    leaderboard into `out`; the leaderboard rows."""
+    leaderboard into `out`; the leaderboard rows, and why each file that could not be read (and
+    is not on the leaderboard) was left out."""
     folder, out = Path(folder), Path(out)
     candidates = sorted(p for p in folder.iterdir() if p.suffix == ".jsonl")
     for link in (p for p in candidates if p.is_symlink()):
@@ -430,9 +432,13 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
     files = [p for p in candidates if p.is_file() and not p.is_symlink()]
     if not files:
         raise GradeError(f"no *.jsonl submissions in folder {folder.name!r}")
-    reports = []
+    reports, unreadable = [], []
     for path in files:
-        report = grade_file(path, tasks, method, rules, dataset, limits)
+        try:
+            report = grade_file(path, tasks, method, rules, dataset, limits)
+        except SubmissionError as err:          # one unreadable file must not stop the class's grading
+            unreadable.append(str(err))
+            continue
         write_atomic(out / f"{path.stem}.grade.json", render_json(report))
         write_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
         reports.append(report)
@@ -441,7 +447,7 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
     write_atomic(out / "leaderboard.md", leaderboard_markdown(rows, title))
     write_atomic(out / "leaderboard.csv", leaderboard_csv(rows))
     write_atomic(out / "leaderboard.html", leaderboard_html(rows, title))
-    return rows
+    return rows, unreadable
 
 
 # ----------------------------------------------------------------------------- export
@@ -458,6 +464,8 @@ def export_tasks(tasks: Sequence, method: str, demos: int = 0) -> list[dict]:
     from llm import ScriptedBackend
     if method not in OUTPUT_FORMATS:
         raise GradeError(f"unknown --method {method!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
+    if demos < 0:
+        raise GradeError(f"--demos {demos}: give the number of retrieved demos per prompt, 0 or more")
     if demos and OUTPUT_FORMATS[method] == "action":
         raise GradeError(f"{method} with demos: its action-level prompts retrieve demos for each subtask "
                          f"the model writes, so they cannot be exported ahead; export with --demos 0, "
@@ -572,19 +580,27 @@ def _cmd_grade(args) -> int:
         target = Path(args.submission)
         if target.is_dir():
             out = Path(args.out) if args.out else target / "grades"
-            rows = grade_folder(target, tasks, out, args.method, args.rules, args.dataset)
-            print(leaderboard_markdown(rows, f"Leaderboard: {args.dataset}"), end="")
+            rows, unreadable = grade_folder(target, tasks, out, args.method, args.rules, args.dataset)
+            sys.stdout.write(json.dumps(rows, indent=2, sort_keys=True) + "\n" if args.json
+                             else leaderboard_markdown(rows, f"Leaderboard: {args.dataset}"))
             print(f"reports and leaderboard.{{md,csv,html}} written to {out}", file=sys.stderr)
-            return 0
+            for reason in unreadable:
+                print(f"error: {reason}; it is not on the leaderboard: make it readable and grade again",
+                      file=sys.stderr)
+            return 1 if unreadable else 0
         report = grade_file(target, tasks, args.method, args.rules, args.dataset)
+        text_json, text_md = render_json(report), render_markdown(report)
+        if args.out:
+            stem = Path(report["submission"]).stem
+            write_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
+            write_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
     except (GradeError, SubmissionError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    text_json, text_md = render_json(report), render_markdown(report)
-    if args.out:
-        stem = Path(report["submission"]).stem
-        write_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
-        write_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
+    except OSError as err:
+        where = f" {Path(err.filename).name!r}" if err.filename else ""
+        print(f"error: cannot read or write{where}: {err.strerror or err}", file=sys.stderr)
+        return 1
     sys.stdout.write(text_json if args.json else text_md)
     return 0
 
@@ -596,7 +612,11 @@ def _cmd_export(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     if args.out:
-        write_atomic(Path(args.out), text)
+        try:
+            write_atomic(Path(args.out), text)
+        except OSError as err:
+            print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
+            return 1
         print(f"{text.count(chr(10))} tasks written to {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)

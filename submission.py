@@ -284,7 +284,11 @@ def read_submission(path: str | os.PathLike, limits: Limits = LIMITS) -> Submiss
         raise SubmissionError(f"submission {path.name!r} is not a regular file")
     problems: list[Problem] = []
     entries: list[Entry] = []
-    with open(path, "rb", buffering=0) as raw:
+    try:
+        raw = open(path, "rb", buffering=0)
+    except OSError as err:
+        raise SubmissionError(f"cannot read submission {path.name!r}: {err.strerror}") from None
+    with raw:
         if not stat.S_ISREG(os.fstat(raw.fileno()).st_mode):
             raise SubmissionError(f"submission {path.name!r} is not a regular file")
         capped = _CappedReader(raw, limits.file_bytes)

@@ -220,7 +220,8 @@ def test_folder_leaderboard(tasks, tmp_path):
     (folder / "notes.txt").write_text("not a submission")
     (folder / "linked.jsonl").symlink_to(FIXTURES / "perfect.jsonl")      # skipped: not a plain file
     out = tmp_path / "grades"
-    rows = grade.grade_folder(folder, tasks, out, "embodied", dataset="world")
+    rows, unreadable = grade.grade_folder(folder, tasks, out, "embodied", dataset="world")
+    assert unreadable == []
     ranking = [(r["rank"], r["submission"], r["sr"], r["exe"]) for r in rows]
     assert ranking == [(1, "perfect.jsonl", 100.0, 100.0), (2, "malformed.jsonl", 25.0, 25.0),
                        (3, "empty_plans.jsonl", 0.0, 100.0), (4, "hostile.jsonl", 0.0, 50.0),
@@ -237,7 +238,7 @@ def test_folder_leaderboard(tasks, tmp_path):
     assert report.CSS in page
     board = (out / "leaderboard.md").read_text(encoding="utf-8")
     assert "&lt;b&gt;" in board
-    rerun = grade.grade_folder(folder, tasks, tmp_path / "again", "embodied", dataset="world")
+    rerun, _ = grade.grade_folder(folder, tasks, tmp_path / "again", "embodied", dataset="world")
     assert rerun == rows
     for name in written:
         assert (out / name).read_bytes() == (tmp_path / "again" / name).read_bytes()

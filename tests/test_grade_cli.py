@@ -66,11 +66,51 @@ def test_grade_a_folder_prints_the_leaderboard(tasks, tmp_path, capsys):
     (["grade", "absent.jsonl", "--dataset", "indistribution"], "cannot read submission 'absent.jsonl'"),
     (["grade", "x.jsonl", "--dataset", "indistribution,mars"], "unknown dataset 'mars'"),
     (["export", "--dataset", "indistribution", "--method", "mldt", "--demos", "3"], "cannot be exported ahead"),
+    (["export", "--dataset", "indistribution", "--method", "react", "--demos", "-1"], "0 or more"),
 ])
 def test_command_errors_exit_2_with_a_message(tmp_path, monkeypatch, capsys, argv, fragment):
     monkeypatch.chdir(tmp_path)
     assert mldt_cli(argv) == 2
     assert fragment in capsys.readouterr().err
+
+
+def test_a_folder_with_an_unreadable_file_grades_the_rest_and_exits_1(tasks, tmp_path, monkeypatch, capsys):
+    import submission
+    folder = tmp_path / "class"
+    folder.mkdir()
+    write_lines(folder / "bob.jsonl", [{"task_id": tasks[0].task_id, "plan": sim.oracle_plan(tasks[0].scene, tasks[0].goal)}])
+    write_lines(folder / "dave.jsonl", [])
+    real_open = open
+
+    def open_refusing_dave(path, *args, **kwargs):   # root reads any file, so refuse this one by hand
+        if Path(path).name == "dave.jsonl":
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+    monkeypatch.setattr(submission, "open", open_refusing_dave, raising=False)
+    assert mldt_cli(["grade", str(folder), "--dataset", "indistribution", "--json"]) == 1
+    captured = capsys.readouterr()
+    assert [row["submission"] for row in json.loads(captured.out)] == ["bob.jsonl"]
+    assert "cannot read submission 'dave.jsonl': Permission denied" in captured.err
+    assert "not on the leaderboard" in captured.err
+    assert (folder / "grades" / "bob.grade.md").exists() and not (folder / "grades" / "dave.grade.md").exists()
+
+
+def test_reports_that_cannot_be_written_exit_1_with_a_message(tasks, tmp_path, capsys):
+    sub = write_lines(tmp_path / "alice.jsonl", [{"task_id": tasks[0].task_id, "plan": []}])
+    blocker = tmp_path / "taken"
+    blocker.write_text("a file where the reports' folder should be")
+    assert mldt_cli(["grade", str(sub), "--dataset", "indistribution", "--out", str(blocker / "grades")]) == 1
+    captured = capsys.readouterr()
+    assert captured.err.startswith("error: cannot read or write") and captured.out == ""
+    assert mldt_cli(["export", "--dataset", "indistribution", "--method", "react",
+                     "--out", str(blocker / "tasks.jsonl")]) == 1
+    assert "error: cannot write" in capsys.readouterr().err
+
+
+def test_a_dataset_named_twice_is_graded_once(tasks, tmp_path, capsys):
+    sub = write_lines(tmp_path / "alice.jsonl", [{"task_id": tasks[0].task_id, "plan": []}])
+    assert mldt_cli(["grade", str(sub), "--dataset", "indistribution,indistribution", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["overall"]["n"] == len(tasks)
 
 
 def test_export_gives_the_planners_first_prompts(tasks, tmp_path):
@@ -107,3 +147,33 @@ def test_assignment_walk_through(tasks, tmp_path, capsys, method):
     assert report["summary"]["overall"]["success"] == 99
     first = report["tasks"][0]
     assert not first["success"] and first["dropped_sample"] == ["I am not sure what to do next."]
+
+
+def test_mldt_assignment_follows_the_readme_recipe(tasks, tmp_path, capsys):
+    """The README's step 2 for mldt, as written there: the task-level answers give the subtasks,
+    each subtask's action-level prompt is asked with `action_stop`; the answers are submitted."""
+    import prompts
+    exported = tmp_path / "tasks.jsonl"
+    assert mldt_cli(["export", "--dataset", "indistribution", "--method", "mldt", "--out", str(exported)]) == 0
+    perfect = {p: a for t in tasks for _, p, a in mldt.reference_outputs(t, "mldt")}
+    asked = []
+
+    def my_model(prompt, stop):
+        asked.append(stop)
+        return perfect[prompt]          # a KeyError here: the recipe built a prompt the planner never sends
+    rows = []
+    for line in exported.read_text(encoding="utf-8").splitlines():
+        task = json.loads(line)
+        answers = []
+        for p in task["prompts"]:
+            answer = my_model(p["prompt"], stop=p["stop"])
+            kept, _ = prompts.truncate(answer.strip(), prompts.GOAL_MARKER)
+            subtasks, _ = prompts.parse_subtasks(kept)
+            for subtask in subtasks:
+                prompt = task["action_prompt"].replace("{subtask}", subtask)
+                answers.append(my_model(prompt, stop=task["action_stop"]))
+        rows.append({"task_id": task["task_id"], "output": answers})
+    assert [prompts.ACTION_MARKER] in asked
+    sub = write_lines(tmp_path / "alice.jsonl", rows)
+    assert mldt_cli(["grade", str(sub), "--dataset", "indistribution", "--method", "mldt", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["summary"]["overall"]["success"] == len(tasks)
