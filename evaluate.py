@@ -373,7 +373,12 @@ def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     path = run_dir / MANIFEST
     if not path.exists():
         raise RunError(f"{run_dir} has no {MANIFEST}: not a run directory")
-    return json.loads(path.read_text(encoding="utf-8")), read_records(run_dir / RECORDS)
+    try:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RunError(f"{path} is not valid JSON ({err}): the run directory was edited or damaged; "
+                       f"rerun it, or leave it out (--runs)") from None
+    return manifest, read_records(run_dir / RECORDS)
 
 
 def find_runs(root: str | os.PathLike = RUNS_DIR) -> list[Path]:
@@ -544,8 +549,9 @@ def open_model(method: str, model: str | None, adapter: str | None = None, repla
     if method == "oracle":
         return None
     import llm
-    if replay:
-        return llm.open_backend(f"replay:{replay}")
+    if replay:       # a model or adapter named picks one backend of a file that recorded several
+        match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
+        return llm.open_backend(f"replay:{replay}", **match)
     settings = {"adapter": adapter} if adapter else {}
     return llm.open_backend(model or DEFAULT_MODEL, **settings)
 
@@ -605,7 +611,8 @@ def register(subparsers) -> None:
     which.add_argument("--planner", metavar="FILE.py:Class|module:Class",
                        help="a planner plugin; this IMPORTS AND RUNS that code with your rights "
                             "(see the README: run students' code in a throwaway container or account)")
-    p.add_argument("--model", default=DEFAULT_MODEL, help="model name or .gguf path (default %(default)s)")
+    p.add_argument("--model", help=f"a model alias, a .gguf path or an http(s):// URL (default {DEFAULT_MODEL}); "
+                                   "with --replay, it picks one backend of a file that recorded several")
     p.add_argument("--adapter", help="LoRA adapter (.gguf)")
     p.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (N)")
     p.add_argument("--limit", type=int, help="only the first K tasks (by task id); may grow on resume")
@@ -625,6 +632,8 @@ def register(subparsers) -> None:
 
 
 def cmd_eval(args) -> int:
+    import llm
+    from grammar import GrammarError
     if args.demos < 0 or (args.limit is not None and args.limit < 1):
         print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
         return 2
@@ -657,7 +666,7 @@ def cmd_eval(args) -> int:
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
         if len(datasets) > 1:
             print(summary_line(f"pooled/{args.method}", everything))
-    except RunError as err:
+    except (RunError, llm.LLMError, GrammarError) as err:   # a missing model, a corrupt transcript...
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -738,14 +738,23 @@ def _parse_value(text: str):
 
 
 def _cmd_complete(args) -> int:
-    settings = dict(item.split("=", 1) for item in args.set)
-    settings = {name: _parse_value(value) for name, value in settings.items()}
+    from grammar import GrammarError
+    malformed = [item for item in args.set if "=" not in item]
+    if malformed:
+        print(f"error: --set {malformed[0]!r}: write NAME=VALUE, e.g. --set repeat_penalty=1.1", file=sys.stderr)
+        return 2
+    settings = {name: _parse_value(value) for name, value in (item.split("=", 1) for item in args.set)}
     prompt = sys.stdin.read() if args.prompt == "-" else args.prompt
-    grammar_text = Path(args.grammar).read_text() if args.grammar else None
+    try:
+        grammar_text = Path(args.grammar).read_text(encoding="utf-8") if args.grammar else None
+    except (OSError, UnicodeDecodeError) as err:
+        print(f"error: cannot read the grammar file {args.grammar}: {getattr(err, 'strerror', None) or err}",
+              file=sys.stderr)
+        return 2
     try:
         backend = open_backend(args.backend, **settings)
         result = backend.complete(prompt, args.max_tokens, args.stop, grammar_text)
-    except LLMError as err:
+    except (LLMError, GrammarError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(result.text)

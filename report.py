@@ -401,9 +401,9 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
                  spot_check: dict | None = None) -> Path:
     """Write every table (md + csv), figure (svg) and report.html into `out_dir`."""
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     paper = paper or load_paper()
-    cells = gather(run_dirs)
+    cells = gather(run_dirs)                 # first, so that a damaged run leaves no half-written report
+    out_dir.mkdir(parents=True, exist_ok=True)
     tables = [
         ("table1", "Table 1: the test sets, ours beside the paper's", table1(tasks_by_dataset or {}, paper),
          "Goals number: goal predicates per task; action step: mean min-steps (the paper's complexity "

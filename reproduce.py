@@ -417,7 +417,11 @@ def cmd_report(args) -> int:
         print(f"error: no run directories under {', '.join(map(str, args.runs))}; run `mldt eval` "
               f"or `mldt reproduce` first", file=sys.stderr)
         return 2
-    path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1())
+    try:
+        path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1())
+    except RunError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     print(f"report: {path}")
     return 0
 

@@ -102,6 +102,32 @@ def test_eval_command_runs_resumes_and_refuses_other_settings(tmp_path, capsys):
     assert "different settings" in err and "settings.rules: 'mldt' (in the run) -> 'vh' (now)" in err
 
 
+@pytest.mark.parametrize("extra, fragment", [
+    (["--model", "missing-model.gguf"], "missing-model.gguf"),
+    (["--model", "nosuch"], "unknown backend 'nosuch'"),
+    (["--replay", "damaged.jsonl.gz"], "does not start a transcript record"),
+])
+def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monkeypatch, capsys, extra, fragment):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "damaged.jsonl.gz").write_bytes(b"not a transcript")
+    argv = ["eval", "--dataset", "indistribution", "--method", "embodied", "--run", str(tmp_path / "run")]
+    args = parser().parse_args(argv + extra)
+    assert args.run(args) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and fragment in err and "Traceback" not in err
+
+
+def test_report_command_refuses_a_damaged_run_with_a_message(shipped, tmp_path, capsys):
+    root, dirs, *_ = shipped
+    damaged = tmp_path / "runs" / "broken"
+    damaged.mkdir(parents=True)
+    (damaged / "manifest.json").write_text("{not json")
+    args = parser().parse_args(["report", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")])
+    assert args.run(args) == 2
+    assert "manifest.json is not valid JSON" in capsys.readouterr().err
+    assert not (tmp_path / "rep").exists()
+
+
 def test_report_command_builds_the_page_from_run_dirs(shipped, tmp_path, capsys):
     root, dirs, *_ = shipped
     args = parser().parse_args(["report", "--runs", str(root / "live"), "--out", str(tmp_path / "rep")])

@@ -105,6 +105,20 @@ def test_transcripts_command_summarises_a_store_and_refuses_a_missing_file(tmp_p
     assert not (tmp_path / "typo.jsonl.gz").exists()
 
 
+@pytest.mark.parametrize("argv, fragment", [
+    (["complete", "hi", "--set", "threads"], "write NAME=VALUE"),
+    (["complete", "hi", "--grammar", "absent.gbnf"], "cannot read the grammar file absent.gbnf"),
+    (["complete", "hi", "--grammar", "bad.gbnf"], "rejected the grammar"),     # the real default model
+])
+def test_complete_command_errors_are_messages(tmp_path, monkeypatch, capsys, argv, fragment):
+    import cli
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "bad.gbnf").write_text("root ::= (")
+    assert cli.main(argv) in (1, 2)
+    captured = capsys.readouterr()
+    assert captured.err.startswith("error: ") and fragment in captured.err and captured.out == ""
+
+
 def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     _record_some(path, 2)
