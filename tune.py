@@ -106,7 +106,7 @@ class TrainConfig:
 
 
 # Embodied and ReAct have one example per task and MLDT-task about 1.3, so one epoch over 300 tasks
-# at an effective batch of 16 gave them 19-25 optimizer steps against MLDT's 180: their first
+# at an effective batch of 16 gave them 19-24 optimizer steps against MLDT's 180: their first
 # adapters still wrote one endless line or repeated a comment (README, "Fine-tuning"). An effective
 # batch of 4 gives them 75-95 steps for the same tokens and time. Embodied still fell short at one
 # epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 -> 0.040) gave it its first
