@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -21,22 +22,24 @@ def bench_eval():
 
 
 def test_from_runs_estimates_the_tasks_left_from_each_sets_mean(tmp_path, bench_eval):
-    for dataset, limit in (("indistribution", 2), ("longtasks", 3)):
-        evaluate.evaluate_dataset(dataset, "oracle", None, tmp_path / "oracle-run" / dataset,
-                                  limit=limit, progress=False)
+    for dataset, limit, seconds in (("indistribution", 2, 10.0), ("longtasks", 3, 20.0)):
+        run_dir = tmp_path / "oracle-run" / dataset
+        evaluate.evaluate_dataset(dataset, "oracle", None, run_dir, limit=limit, progress=False)
+        records = [json.loads(line) for line in (run_dir / "records.jsonl").read_text().splitlines()]
+        (run_dir / "records.jsonl").write_text("".join(       # fixed times: 10 s and 20 s per task
+            json.dumps({**r, "llm_seconds": seconds - 1.0, "kit_seconds": 1.0}) + "\n" for r in records))
     entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
     rows = entry["datasets"]
     assert [rows[d]["tasks"] for d in ("indistribution", "longtasks")] == [2, 3]
     # the estimate counts each set as datagen.TEST_SIZE tasks: every shipped test set has that many
     assert all(len(datagen.load_tasks(d)) == datagen.TEST_SIZE == 100 for d in datagen.DATASETS)
-    for dataset, left in (("indistribution", 98), ("longtasks", 97)):
-        assert rows[dataset]["seconds_left"] == pytest.approx(left * rows[dataset]["seconds_per_task"])
-    # the two sets with no records count at the run's mean over the five tasks it has
+    assert rows["indistribution"]["seconds_left"] == pytest.approx(98 * 10.0)
+    assert rows["longtasks"]["seconds_left"] == pytest.approx(97 * 20.0)
+    assert rows["longtasks"]["model_share"] == pytest.approx(19 / 20)
+    # the two sets with no records count at the run's mean over its five tasks, (2*10 + 3*20) / 5 = 16 s
     assert entry["unstarted_sets"] == ["novelscenes", "noveltasks"]
-    unstarted = 2 * datagen.TEST_SIZE * entry["seconds_per_task"]
-    assert entry["hours_left"] == pytest.approx(
-        (sum(r["seconds_left"] for r in rows.values()) + unstarted) / 3600)
-    assert entry["hours_left"] > 0
+    assert entry["seconds_per_task"] == pytest.approx(16.0)
+    assert entry["hours_left"] == pytest.approx((980 + 1940 + 2 * 100 * 16) / 3600)
 
 
 def test_a_finished_set_has_nothing_left(tmp_path, bench_eval):

@@ -174,33 +174,49 @@ def test_prompt_too_long_is_recorded_and_the_run_goes_on(tmp_path):
     assert evaluate.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
 
 
+def test_tasks_to_do_are_ordered_by_their_first_prompt_and_records_come_back_in_task_order(tmp_path):
+    planner, backend = mldt.make_planner("embodied"), reference_backend(TASKS)
+    first = {t.task_id: mldt.reference_outputs(t, "embodied")[0][1] for t in TASKS}
+    key = evaluate.prompt_order(TASKS, planner, backend)
+    assert [t.task_id for t in sorted(TASKS, key=key)] == sorted(first, key=lambda i: (first[i], i))
+    assert evaluate.prompt_order(TASKS, mldt.make_planner("oracle"), None)(TASKS[0]) == ("", TASKS[0].task_id)
+    records = evaluate.run(TASKS, planner, backend, tmp_path, SETTINGS, order=key, progress=False)
+    assert [r["task_id"] for r in records] == [t.task_id for t in TASKS]
+    written = [json.loads(line)["task_id"] for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert written == sorted(first, key=lambda i: (first[i], i))       # the order they were planned in
+
+
 KILL_SCRIPT = textwrap.dedent("""
     import sys, time
     sys.path[:0] = [{root!r}, {tests!r}]
     import evaluate, llm, mldt
     from test_evaluate import TASKS, SETTINGS, reference_backend
     reference = reference_backend(TASKS)
-    def slow(prompt):
-        time.sleep(0.3)
+    calls = []
+    def blocks_on_the_third_task(prompt):      # Embodied asks once per task
+        calls.append(prompt)
+        if len(calls) == 3:
+            open(sys.argv[2], "w").close()         # tell the test where it stands, then hang
+            time.sleep(600)
         return reference.complete(prompt, 256).text
-    evaluate.run(TASKS, mldt.make_planner("embodied"), llm.ScriptedBackend(slow), sys.argv[1], SETTINGS,
-                 progress=False)
+    evaluate.run(TASKS, mldt.make_planner("embodied"), llm.ScriptedBackend(blocks_on_the_third_task),
+                 sys.argv[1], SETTINGS, progress=False)
 """)
 
 
 def test_killing_a_run_and_starting_again_loses_and_repeats_nothing(tmp_path):
     script = tmp_path / "kill_me.py"
     script.write_text(KILL_SCRIPT.format(root=str(ROOT), tests=str(ROOT / "tests")))
-    run_dir = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, str(script), str(run_dir)])
+    run_dir, blocked = tmp_path / "run", tmp_path / "blocked"
+    proc = subprocess.Popen([sys.executable, str(script), str(run_dir), str(blocked)])
     records = run_dir / "records.jsonl"
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and (not records.exists() or len(records.read_text().splitlines()) < 2):
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and not blocked.exists() and proc.poll() is None:
         time.sleep(0.05)
-    os.kill(proc.pid, signal.SIGKILL)
+    assert blocked.exists(), "the child never reached its third task"
+    os.kill(proc.pid, signal.SIGKILL)                 # killed in the middle of the third task
     proc.wait()
-    done_before = len(records.read_text().splitlines())
-    assert 2 <= done_before < len(TASKS)
+    assert len(records.read_text().splitlines()) == 2
     resumed = evaluate.run(TASKS, mldt.make_planner("embodied"), reference_backend(TASKS), run_dir, SETTINGS,
                            progress=False)
     clean = evaluate.run(TASKS, mldt.make_planner("embodied"), reference_backend(TASKS), tmp_path / "clean",
@@ -235,8 +251,7 @@ def test_metrics_follow_the_papers_definitions():
 def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
     records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
     m = evaluate.metrics(records)
-    assert (m["sr"] * 4) == int(m["sr"] * 4) and (m["exe"] * 4) == int(m["exe"] * 4)
-    assert m["sr"] == 100 * sum(i % 7 == 0 for i in range(400)) / 400
+    assert (m["sr"], m["exe"]) == (14.5, 66.5)        # 58 and 266 of the 400 tasks
 
 
 def test_min_step_bins_cover_every_record_once():

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from submission import LIMITS, Limits, SubmissionError, read_submission
+from submission import Limits, SubmissionError, read_submission
 
 GOOD = {"task_id": "t1", "plan": ["[walk] <kitchen> (1)"]}
 
@@ -236,8 +236,12 @@ def test_unreadable_paths_are_errors_not_crashes(tmp_path):
             read_submission(fifo)               # would block forever if opened
 
 
-def test_documented_limits_hold_a_generous_honest_submission():
-    # 400 tasks of 100-step plans in one file, each line well under the line limit
+def test_documented_limits_hold_a_generous_honest_submission(tmp_path):
+    # 400 tasks of 100-step plans in one file (about 2 MB) are read whole, with no problem
     step = "[putin] <cutleryfork> (1234) <dishwasher> (152)"
-    one = len(line({"task_id": "indistribution-0001", "plan": [step] * 100}))
-    assert one < LIMITS.line_bytes and 400 * one < LIMITS.file_bytes and 400 < LIMITS.lines
+    path = tmp_path / "generous.jsonl"
+    path.write_bytes(b"".join(line({"task_id": f"indistribution-{i:04d}", "plan": [step] * 100})
+                              for i in range(400)))
+    submission = read_submission(path)
+    assert len(submission.entries) == 400 and submission.problems == ()
+    assert submission.bytes_read == path.stat().st_size

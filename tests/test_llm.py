@@ -137,22 +137,19 @@ def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
 
 
 def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
-    class Small(llm.ScriptedBackend):
-        def complete(self, prompt, max_tokens, stop=(), grammar=None):
-            if len(prompt) > 10:
-                raise llm.PromptTooLong(len(prompt), 10)
-            return super().complete(prompt, max_tokens, stop, grammar)
-
+    small = llm.open_backend("smollm2-135m", n_ctx=32)              # the real model, a tiny context
+    long_prompt = "walk to the kitchen and open the fridge, " * 8
     path = tmp_path / "t.jsonl.gz"
-    recorder = llm.RecordingBackend(Small(lambda p: "ok"), llm.TranscriptStore(path))
-    with pytest.raises(llm.PromptTooLong):
-        recorder.complete("a much too long prompt", 8)
-    assert recorder.complete("short", 8).text == "ok"
+    recorder = llm.RecordingBackend(small, llm.TranscriptStore(path))
+    with pytest.raises(llm.PromptTooLong) as live:
+        recorder.complete(long_prompt, 8)
+    assert live.value.n_ctx == 32 and live.value.tokens == len(small.tokenize(long_prompt)) > 32
+    short = recorder.complete("# task:", 4)
     replay = llm.open_backend(f"replay:{path}")
-    with pytest.raises(llm.PromptTooLong, match="holds 10") as caught:
-        replay.complete("a much too long prompt", 8)
-    assert (caught.value.tokens, caught.value.n_ctx) == (22, 10)
-    assert replay.complete("short", 8).text == "ok"
+    with pytest.raises(llm.PromptTooLong, match="holds 32") as caught:
+        replay.complete(long_prompt, 8)
+    assert (caught.value.tokens, caught.value.n_ctx) == (live.value.tokens, 32)
+    assert replay.complete("# task:", 4).text == short.text
 
 
 def test_replay_picks_among_recorded_backends(tmp_path):
@@ -401,6 +398,15 @@ def test_http_chat_sends_one_user_message(server_url):
     answer = chat.complete("Say hello.", 6)
     assert answer.text.strip() and answer.tokens_out <= 6
     assert answer.tokens_in > 4                      # the chat template wraps the message
+
+
+@needs_model
+def test_http_prompt_too_long_and_a_wrong_path_from_the_real_server(server_url):
+    remote = llm.open_backend(server_url, repeat_penalty=1.0, retries=0)
+    with pytest.raises(llm.PromptTooLong, match="does not fit"):
+        remote.complete("walk to the kitchen and open the fridge. " * 400, 4)     # over 2,048 tokens
+    with pytest.raises(llm.LLMError, match="HTTP 404: check the server URL"):
+        llm.open_backend(server_url.rsplit("/", 1)[0] + "/nowhere", retries=0).complete("p", 4)
 
 
 class _Stub(http.server.BaseHTTPRequestHandler):

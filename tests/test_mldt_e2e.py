@@ -47,6 +47,7 @@ def _small_tasks(dataset):
 
 @pytest.mark.parametrize("dataset", datagen.DATASETS)
 def test_every_method_runs_with_the_real_model(backend, dataset):
+    planned = 0
     for task in _small_tasks(dataset):
         for method in LLM_METHODS:
             planner = mldt.make_planner(method, demos=3, max_tokens=E2E_MAX_TOKENS)
@@ -64,12 +65,15 @@ def test_every_method_runs_with_the_real_model(backend, dataset):
             execution = sim.execute(task.scene, result.plan, task.goal, rules="mldt")
             if not result.plan:
                 assert execution.executable and not execution.success     # an empty plan, as such
+            planned += 1
+    assert planned >= len(LLM_METHODS)        # the small tasks' prompts fit: most plans were made
 
 
 def test_grammar_constrained_decoding_gives_only_calls(backend):
     task = _small_tasks("indistribution")[0]
     result = mldt.make_planner("mldt", demos=3, grammar=True, max_tokens=E2E_MAX_TOKENS).plan(task, backend)
     assert result.outputs[0]["level"] == "task"
+    checked = 0
     for output in result.outputs:
         if output["finish_reason"] != "stop":
             continue                                  # cut mid-line by the cap: the last line may be partial
@@ -77,6 +81,8 @@ def test_grammar_constrained_decoding_gives_only_calls(backend):
             assert all(line.startswith("#") for line in output["dropped"]), output["text"]
         else:                                         # only calls, and every call parses
             assert output["dropped"] == [], output["text"]
+        checked += 1
+    assert checked >= 1, [o["finish_reason"] for o in result.outputs]
 
 
 def test_token_caps_are_twice_the_longest_perfect_answer(backend):

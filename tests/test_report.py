@@ -54,13 +54,10 @@ def test_table2_pools_our_runs_and_quotes_the_papers(built):
     out, _, dirs = built
     rows = list(csv.DictReader(io.StringIO((out / "table2.csv").read_text())))
     ours = {r["method"]: r for r in rows}
-    records = [r for d in dirs if "embodied" in str(d) for r in evaluate.load_run(d)[1]]
-    m = evaluate.metrics(records)
-    assert ours["embodied"]["SR / Exe (ours, pooled)"].startswith(f"{m['sr']:.2f} / {m['exe']:.2f}")
+    # 2 of the 4 tasks per set answered with nothing: an empty plan, executable and unsuccessful
+    assert ours["embodied"]["SR / Exe (ours, pooled)"].startswith("50.00 / 100.00")
     assert "(8 tasks, 2/4 sets)" in ours["embodied"]["SR / Exe (ours, pooled)"]
-    paper = report.load_paper()
-    assert ours["embodied"]["Llama-13B (paper, fine-tuned)"] == "{:.2f} / {:.2f}".format(
-        *paper["table2"]["rows"]["embodied"][4])
+    assert ours["embodied"]["Llama-13B (paper, fine-tuned)"] == "78.25 / 90.00"      # the paper's Table 2
     assert ours["oracle"]["SR / Exe (ours, pooled)"].startswith("100.00 / 100.00")
 
 
@@ -69,7 +66,7 @@ def test_table3_holds_demo_runs_with_longtasks_and_the_papers_gpt_numbers(built)
     rows = list(csv.DictReader(io.StringIO((out / "table3.csv").read_text())))
     assert [r["method"] for r in rows] == ["embodied"]
     assert rows[0]["GPT-4, LongTasks (paper)"] == "74.00 / 80.00"
-    assert rows[0]["SR / Exe LongTasks (ours)"] != "-"
+    assert rows[0]["SR / Exe LongTasks (ours)"].startswith("50.00 / 100.00")
 
 
 def test_table1_computes_the_papers_columns(built):

@@ -355,10 +355,13 @@ def test_checkpoints_round_trip_keep_the_last_ones_and_ignore_a_half_written_fol
     torch = pytest.importorskip("torch")
     pytest.importorskip("safetensors")
     assert checkpoints.latest_checkpoint(tmp_path) is None
+    states = {}
     for step in (1, 2, 3):
         lora = {"a": torch.full((2, 3), float(step)), "b": torch.arange(4.0) * step}
+        torch.manual_seed(step)                               # a different RNG state per checkpoint
+        states[step] = torch.get_rng_state()
         checkpoints.save_checkpoint(tmp_path, checkpoints.Checkpoint(
-            step, 100 * step, step + 0.123, lora, {"state": {}, "param_groups": []}, torch.get_rng_state()),
+            step, 100 * step, step + 0.123, lora, {"state": {}, "param_groups": []}, states[step]),
             keep=2)
     assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step-000002", "step-000003"]
     (tmp_path / "checkpoints" / "step-000009").mkdir()        # killed before its state.json was written
@@ -366,7 +369,7 @@ def test_checkpoints_round_trip_keep_the_last_ones_and_ignore_a_half_written_fol
     assert (saved.step, saved.tokens, saved.seconds) == (3, 300, 3.12)
     assert torch.equal(saved.lora["a"], torch.full((2, 3), 3.0))
     assert torch.equal(saved.lora["b"], torch.arange(4.0) * 3)
-    assert torch.equal(saved.rng, torch.get_rng_state())
+    assert torch.equal(saved.rng, states[3]) and not torch.equal(saved.rng, states[2])
 
 
 def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_path):
@@ -379,3 +382,19 @@ def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_p
     checkpoints.check_or_write_identity(tmp_path, identity(pass_tokens=None))
     with pytest.raises(tune.TuneError, match="config.lr"):
         checkpoints.check_or_write_identity(tmp_path, identity(lr=1e-3))
+
+
+def test_select_tasks_keeps_whole_tasks_seeded_and_in_file_order():
+    groups = [["t0", 2], ["t1", 1], ["t2", 3], ["t3", 1]]
+    examples = [{"i": i} for i in range(7)]
+    spans = {"t0": [0, 1], "t1": [2], "t2": [3, 4, 5], "t3": [6]}
+    picked = corpus.select_tasks(examples, groups, 2, seed=0)
+    assert corpus.select_tasks(examples, groups, 2, seed=0) == picked             # seeded
+    ids = [e["i"] for e in picked]
+    chosen = [task for task, span in spans.items() if set(span) & set(ids)]
+    assert len(chosen) == 2 and ids == [i for task in chosen for i in spans[task]]   # whole tasks, in order
+    assert any(corpus.select_tasks(examples, groups, 2, seed=s) != picked for s in range(1, 10))
+    assert corpus.select_tasks(examples, groups, None, seed=0) == examples
+    assert corpus.select_tasks(examples, groups, 9, seed=0) == examples
+    with pytest.raises(corpus.TuneError, match="do not add up"):
+        corpus.select_tasks(examples[:-1], groups, 2, seed=0)

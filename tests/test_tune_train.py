@@ -176,7 +176,13 @@ def test_tune_method_writes_the_adapter_and_a_manifest_saying_where_it_came_from
     assert manifest["dev_loss"] > 0 and manifest["final_train_loss"] > 0
     verification = manifest["verification"]
     assert verification["examples"] == 1
-    assert verification["identical"] + verification["differ"] == 1
+    # one example, compared both ways: a difference is described where the two answers part
+    assert len(verification["differences"]) == verification["differ"] == 1 - verification["identical"]
+    assert all(0 <= d["first_difference"] <= min(len(d["torch"]), len(d["llama_cpp"]))
+               and d["torch"][:d["first_difference"]] == d["llama_cpp"][:d["first_difference"]]
+               for d in verification["differences"])
+    assert verification["backend"]["adapter_sha256"] == manifest["adapter_sha256"]
+    assert verification["base_identical"] in (0, 1)     # the control, without the adapter, was run
     assert json.loads((tmp_path / "smollm2-135m-mldt.json").read_text()) == manifest
     metadata, tensors = lora_gguf.read_adapter(adapter)
     assert metadata["adapter.lora.alpha"] == pytest.approx(8.0)

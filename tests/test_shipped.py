@@ -1,0 +1,50 @@
+"""The shipped artefacts agree with each other, so that `make reproduce` works on a fresh clone:
+every shipped run replays from its transcript with no completion missing, and the adapter manifests
+and fine-tuned runs name the adapter files that are in `adapters/`."""
+from __future__ import annotations
+
+import json
+
+import pytest
+
+import datagen
+import evaluate
+import llm
+import reproduce
+
+FIRST = 3          # tasks replayed per shipped run: every run ships at least its first 25
+
+
+def first_tasks(dataset: str) -> list:
+    return datagen.load_tasks(dataset)[:FIRST]
+
+
+@pytest.fixture(scope="module")
+def replayed(tmp_path_factory) -> dict:
+    """The first tasks of every shipped run, replayed as `make reproduce` does (no model)."""
+    out = tmp_path_factory.mktemp("reproduce")
+    dirs = reproduce.replay_shipped(out, progress=False, load=first_tasks)
+    return {(d.parent.name, d.name): evaluate.load_run(d) for d in dirs}
+
+
+def test_every_shipped_run_replays_from_its_transcript(replayed):
+    shipped = {(name, dataset) for name, dataset, _, _ in reproduce.shipped_runs()}
+    assert set(replayed) == shipped and len(shipped) >= 4 * 9       # nine model rows of four sets at least
+    for (name, dataset), (manifest, records) in sorted(replayed.items()):
+        assert [r["task_id"] for r in records] == [t.task_id for t in first_tasks(dataset)], name
+        assert all(r["calls"] >= 1 and r["outputs"] for r in records), name   # answered, not skipped
+        assert manifest["settings"]["method"] == name.split("-smollm2")[0], name
+
+
+def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
+    manifests = sorted(reproduce.ADAPTERS_DIR.glob("*.json"))
+    assert {json.loads(p.read_text(encoding="utf-8"))["method"] for p in manifests} == {
+        "embodied", "react", "mldt", "mldt-goal", "mldt-task"}
+    for path in manifests:
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        assert llm.file_sha256(reproduce.ADAPTERS_DIR / manifest["adapter"]) == manifest["adapter_sha256"], path
+    tuned = [(name, m["backend"]) for name, _, m, _ in reproduce.shipped_runs() if m["backend"].get("adapter")]
+    assert {backend["adapter"] for _, backend in tuned} == {json.loads(p.read_text(encoding="utf-8"))["adapter"]
+                                                            for p in manifests}
+    for name, backend in tuned:
+        assert llm.file_sha256(reproduce.ADAPTERS_DIR / backend["adapter"]) == backend["adapter_sha256"], name
