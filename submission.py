@@ -99,11 +99,12 @@ class _CappedReader(io.RawIOBase):
         return len(data)
 
 
-def _guess_task_id(prefix: str | bytes) -> str | None:
-    """The task id a rejected line seems to be about, read from its start (for feedback only)."""
-    if isinstance(prefix, bytes):
-        prefix = prefix[:2048].decode("utf-8", "replace")
-    match = re.search(r'"task_id"\s*:\s*"([^"\\]{1,200})"', prefix[:2048])
+def _guess_task_id(text: str | bytes) -> str | None:
+    """The task id a rejected line (at most a line's byte limit) seems to be about, so that its
+    task is reported `invalid` rather than `missing` (for feedback only)."""
+    if isinstance(text, bytes):
+        text = text.decode("utf-8", "replace")
+    match = re.search(r'"task_id"\s*:\s*"([^"\\]{1,200})"', text)
     return match.group(1) if match else None
 
 

@@ -59,8 +59,14 @@ def test_malformed_json_is_reported_with_line_and_rest_still_read(tmp_path):
     sub = read_submission(write(tmp_path, data))
     assert ids(sub) == ["a", "c"]
     assert problems(sub) == [(2, "json"), (3, "json")]
-    assert sub.problems[0].task_id == "b"          # told from the line's start, for the task's feedback
+    assert sub.problems[0].task_id == "b"          # told from the line, for the task's feedback
     assert "column" in sub.problems[0].message
+
+
+def test_a_malformed_line_names_its_task_even_when_the_id_comes_after_a_long_output(tmp_path):
+    long_first = b'{"output": "' + b"walk('kitchen(id:1)')\\n" * 500 + b'", "task_id": "b", }\n'
+    sub = read_submission(write(tmp_path, good("a") + long_first))
+    assert problems(sub) == [(2, "json")] and sub.problems[0].task_id == "b"
 
 
 @pytest.mark.parametrize("obj, fragment", [
