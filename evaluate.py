@@ -544,16 +544,17 @@ def run_name(method: str, model: str | None, adapter: str | None, demos: int, gr
     return "-".join(parts)
 
 
-def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None):
-    """The backend for a method: None for the oracle, a transcript replay, or a live model."""
+def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None,
+               settings: dict | None = None):
+    """The backend for a method: None for the oracle, a transcript replay, or a live model; `settings`
+    go to the backend (llm.open_backend), and its identity in the run's manifest records them."""
     if method == "oracle":
         return None
     import llm
     if replay:       # a model or adapter named picks one backend of a file that recorded several
         match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
-        return llm.open_backend(f"replay:{replay}", **match)
-    settings = {"adapter": adapter} if adapter else {}
-    return llm.open_backend(model or DEFAULT_MODEL, **settings)
+        return llm.open_backend(f"replay:{replay}", **match, **(settings or {}))
+    return llm.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **(settings or {}))
 
 
 def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,
@@ -625,6 +626,9 @@ def register(subparsers) -> None:
                    help="run directory (with --dataset all: one subfolder per set)")
     p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
     p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; recorded in "
+                        "the run's manifest, so a run directory made without it refuses it")
     p.set_defaults(run=cmd_eval)
     import reproduce
     reproduce.register_report(subparsers)
@@ -650,7 +654,7 @@ def cmd_eval(args) -> int:
     name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
                     replay=bool(args.replay))
     try:
-        backend = open_model(args.method, args.model, args.adapter, args.replay)
+        backend = open_model(args.method, args.model, args.adapter, args.replay, llm.parse_settings(args.set))
         everything = []
         for dataset in datasets:
             if args.run_dir is None:

@@ -737,13 +737,21 @@ def _parse_value(text: str):
         return text
 
 
+def parse_settings(items: Sequence[str]) -> dict:
+    """`--set NAME=VALUE` options as backend settings (VALUE read as JSON where it is JSON)."""
+    malformed = [item for item in items if "=" not in item]
+    if malformed:
+        raise LLMError(f"--set {malformed[0]!r}: write NAME=VALUE, e.g. --set repeat_penalty=1.1")
+    return {name: _parse_value(value) for name, value in (item.split("=", 1) for item in items)}
+
+
 def _cmd_complete(args) -> int:
     from grammar import GrammarError
-    malformed = [item for item in args.set if "=" not in item]
-    if malformed:
-        print(f"error: --set {malformed[0]!r}: write NAME=VALUE, e.g. --set repeat_penalty=1.1", file=sys.stderr)
+    try:
+        settings = parse_settings(args.set)
+    except LLMError as err:
+        print(f"error: {err}", file=sys.stderr)
         return 2
-    settings = {name: _parse_value(value) for name, value in (item.split("=", 1) for item in args.set)}
     prompt = sys.stdin.read() if args.prompt == "-" else args.prompt
     try:
         grammar_text = Path(args.grammar).read_text(encoding="utf-8") if args.grammar else None

@@ -106,6 +106,8 @@ def test_eval_command_runs_resumes_and_refuses_other_settings(tmp_path, capsys):
     (["--model", "missing-model.gguf"], "missing-model.gguf"),
     (["--model", "nosuch"], "unknown backend 'nosuch'"),
     (["--replay", "damaged.jsonl.gz"], "does not start a transcript record"),
+    (["--set", "threads"], "write NAME=VALUE"),
+    (["--set", "nosuch=1"], "LlamaBackend does not take nosuch"),
 ])
 def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monkeypatch, capsys, extra, fragment):
     monkeypatch.chdir(tmp_path)
@@ -115,6 +117,18 @@ def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monke
     assert args.run(args) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: ") and fragment in err and "Traceback" not in err
+
+
+def test_eval_command_passes_backend_settings_and_records_them(tmp_path, capsys):
+    run = tmp_path / "run"
+    argv = ["eval", "--dataset", "indistribution", "--method", "mldt-task", "--limit", "1", "--stop-when-decided",
+            "--run", str(run), "--set", "repeat_penalty=1.1"]        # the real default model, the paper's penalty
+    args = parser().parse_args(argv)
+    assert args.run(args) == 0
+    assert json.loads((run / "manifest.json").read_text())["backend"]["repeat_penalty"] == 1.1
+    args = parser().parse_args(argv[:-2])                               # the same run without it is refused
+    assert args.run(args) == 2
+    assert "backend.repeat_penalty: 1.1 (in the run) -> 1.0 (now)" in capsys.readouterr().err
 
 
 def test_report_command_refuses_a_damaged_run_with_a_message(shipped, tmp_path, capsys):
