@@ -51,13 +51,13 @@ $(VENV)/.installed-train: pyproject.toml | $(PY)
 	$(PY) -m pip install --quiet -e '.[train]'
 	touch $@
 
-# Rebuild the corpora and the LoRA adapters from scratch (hours on 2 CPU cores; running
-# `$(PY) -m cli tune --method all` again resumes an interrupted training run).
-# Resumes an interrupted rebuild from its checkpoints in results/tune (a run whose corpus or settings
-# changed is refused there); FRESH=1 discards them and trains every adapter from the first step.
+# Rebuild the corpora and the LoRA adapters (hours on 2 CPU cores). Running it again resumes an
+# interrupted rebuild from its checkpoints in results/tune, and re-exports a finished one from its
+# last checkpoint; a run whose corpus or settings changed is refused there. FRESH=1 discards the
+# checkpoints and trains every adapter from the first step.
 finetune: install $(VENV)/.installed-train model
 	$(PY) -m cli corpus --method all --teacher oracle
-	$(PY) -m cli tune --method all $(if $(FRESH),--fresh,)
+	$(PY) -m cli tune --method all $(if $(filter 1,$(FRESH)),--fresh,)
 
 clean:
 	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune

@@ -37,7 +37,7 @@ def check_or_write_identity(work_dir: Path, identity: dict) -> None:
                 differ += sorted(f"config.{k}" for k in set(old["config"]) | set(identity["config"])
                                  if old["config"].get(k) != identity["config"].get(k))
             raise TuneError(f"{work_dir} holds a run with other settings or data ({', '.join(differ)}); "
-                            "use --fresh to start over or another work directory")
+                            "use --fresh (make finetune FRESH=1) to start over, or another work directory")
         return
     write_atomic(path, dump_json(identity))
 

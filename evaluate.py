@@ -154,16 +154,20 @@ def grown_limit(old: int | None, new: int | None) -> int | None:
     return None if old is None or new is None else max(old, new)
 
 
+def read_manifest(path: Path, remedy: str) -> dict:
+    """A run's manifest.json, or a RunError saying it is damaged and what to do (`remedy`)."""
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as err:
+        raise RunError(f"{path} is not valid JSON ({err}); {remedy}") from None
+
+
 def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
     """Create the run directory with `manifest`, or check an existing one agrees with it."""
     run_dir = Path(run_dir)
     path = run_dir / MANIFEST
     if path.exists():
-        try:
-            old = json.loads(path.read_text(encoding="utf-8"))
-        except json.JSONDecodeError as err:
-            raise RunError(f"{path} is not valid JSON ({err}); move the run directory away or "
-                           f"choose another --run") from None
+        old = read_manifest(path, "move the run directory away or choose another --run")
         diff = manifest_differences(old, manifest)
         if diff:
             raise RunError(f"run directory {run_dir} was made with different settings:\n  "
@@ -373,11 +377,7 @@ def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     path = run_dir / MANIFEST
     if not path.exists():
         raise RunError(f"{run_dir} has no {MANIFEST}: not a run directory")
-    try:
-        manifest = json.loads(path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise RunError(f"{path} is not valid JSON ({err}): the run directory was edited or damaged; "
-                       f"rerun it, or leave it out (--runs)") from None
+    manifest = read_manifest(path, "the run directory was edited or damaged: rerun it, or leave it out (--runs)")
     return manifest, read_records(run_dir / RECORDS)
 
 
@@ -551,6 +551,9 @@ def open_model(method: str, model: str | None, adapter: str | None = None, repla
     if method == "oracle":
         return None
     import llm
+    taken = sorted({"model", "adapter"} & set(settings or {}))
+    if taken:
+        raise llm.LLMError(f"--set {taken[0]}=...: give the {taken[0]} with --{taken[0]}")
     if replay:       # a model or adapter named picks one backend of a file that recorded several
         match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
         return llm.open_backend(f"replay:{replay}", **match, **(settings or {}))
@@ -627,8 +630,9 @@ def register(subparsers) -> None:
     p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
     p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; recorded in "
-                        "the run's manifest, so a run directory made without it refuses it")
+                   help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; those that "
+                        "change the answers are recorded in the run's manifest, so a run made without them "
+                        "refuses them")
     p.set_defaults(run=cmd_eval)
     import reproduce
     reproduce.register_report(subparsers)
@@ -670,7 +674,7 @@ def cmd_eval(args) -> int:
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
         if len(datasets) > 1:
             print(summary_line(f"pooled/{args.method}", everything))
-    except (RunError, llm.LLMError, GrammarError) as err:   # a missing model, a corrupt transcript...
+    except (RunError, llm.LLMError, GrammarError, OSError) as err:   # a missing model, a corrupt transcript...
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -9,6 +9,7 @@ from pathlib import Path
 import pytest
 
 import evaluate
+import fetch
 import reproduce
 from test_evaluate import TASKS, reference_backend
 
@@ -108,6 +109,8 @@ def test_eval_command_runs_resumes_and_refuses_other_settings(tmp_path, capsys):
     (["--replay", "damaged.jsonl.gz"], "does not start a transcript record"),
     (["--set", "threads"], "write NAME=VALUE"),
     (["--set", "nosuch=1"], "LlamaBackend does not take nosuch"),
+    (["--set", "model=x"], "give the model with --model"),
+    (["--replay", "."], "Is a directory"),
 ])
 def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monkeypatch, capsys, extra, fragment):
     monkeypatch.chdir(tmp_path)
@@ -119,6 +122,8 @@ def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monke
     assert err.startswith("error: ") and fragment in err and "Traceback" not in err
 
 
+@pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
+                    reason="default model missing: run `make model`")
 def test_eval_command_passes_backend_settings_and_records_them(tmp_path, capsys):
     run = tmp_path / "run"
     argv = ["eval", "--dataset", "indistribution", "--method", "mldt-task", "--limit", "1", "--stop-when-decided",

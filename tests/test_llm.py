@@ -108,7 +108,8 @@ def test_transcripts_command_summarises_a_store_and_refuses_a_missing_file(tmp_p
 @pytest.mark.parametrize("argv, fragment", [
     (["complete", "hi", "--set", "threads"], "write NAME=VALUE"),
     (["complete", "hi", "--grammar", "absent.gbnf"], "cannot read the grammar file absent.gbnf"),
-    (["complete", "hi", "--grammar", "bad.gbnf"], "rejected the grammar"),     # the real default model
+    pytest.param(["complete", "hi", "--grammar", "bad.gbnf"], "rejected the grammar",   # the real default model
+                 marks=needs_model),
 ])
 def test_complete_command_errors_are_messages(tmp_path, monkeypatch, capsys, argv, fragment):
     import cli
@@ -136,6 +137,7 @@ def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
     assert llm.TranscriptStore(path).get(both.key("new", 8))["text"] == "live new"
 
 
+@needs_model
 def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
     small = llm.open_backend("smollm2-135m", n_ctx=32)              # the real model, a tiny context
     long_prompt = "walk to the kitchen and open the fridge, " * 8

@@ -66,7 +66,7 @@ def test_every_method_runs_with_the_real_model(backend, dataset):
             if not result.plan:
                 assert execution.executable and not execution.success     # an empty plan, as such
             planned += 1
-    assert planned >= len(LLM_METHODS)        # the small tasks' prompts fit: most plans were made
+    assert planned >= len(LLM_METHODS)        # at least a task's worth of plans: the prompts fit
 
 
 def test_grammar_constrained_decoding_gives_only_calls(backend):
