@@ -46,8 +46,12 @@ data: install
 bench: install model
 	@set -e; for script in bench/bench_*.py; do echo "== $$script"; $(PY) $$script; done
 
-# The [train] extra (torch 2.13.0 CPU, transformers, peft, gguf), only for fine-tuning.
+# The [train] extra (torch 2.13.0 CPU, transformers, peft, gguf, safetensors), only for fine-tuning.
+# TORCH_INDEX, e.g. "--index-url URL" of PyTorch's CPU-only wheels, installs torch from there first
+# (a plain pip install of torch on Linux pulls a multi-GB CUDA build).
+TORCH_INDEX ?=
 $(VENV)/.installed-train: pyproject.toml | $(PY)
+	$(if $(TORCH_INDEX),$(PY) -m pip install --quiet torch==2.13.0 $(TORCH_INDEX),)
 	$(PY) -m pip install --quiet -e '.[train]'
 	touch $@
 
@@ -60,5 +64,6 @@ finetune: install $(VENV)/.installed-train model
 	$(PY) -m cli tune --method all $(if $(filter 1,$(FRESH)),--fresh,)
 
 clean:
-	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune
+	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune \
+		results/report data/corpus
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

@@ -5,7 +5,7 @@ of prompt-prefix reuse across consecutive calls, the kit's overhead per call aga
 llama-cpp-python call on the same prompts, the cost of the repeat penalty and of a grammar, and how
 fast transcripts record and replay. Writes results/bench/llm.json (atomically) and prints a summary.
 
-    .venv/bin/python bench/bench_llm.py [--repeats 3]
+    .venv/bin/python bench/bench_llm.py [--repeats 2]
 
 On a shared machine the wall-clock figures are noisy: the load average at start and end is recorded
 with them. The kit's own work per call (key, tokenization, bookkeeping) is also timed on its own,

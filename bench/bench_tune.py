@@ -122,6 +122,10 @@ def main(argv=None) -> int:
                 "train_seconds", "tokens_per_second", "train_tokens", "steps", "precision", "threads")}
         results[method] = entry
         _write(args, config, results)          # after every method, so a cut-short run keeps its figures
+    if not results:                            # no corpus: keep the figures already there
+        print("bench_tune: no method measured (build the corpora with `mldt corpus --method all`); "
+              f"{args.out} left as it was", file=sys.stderr)
+        return 0
     path = _write(args, config, results)
     print(f"wrote {path.relative_to(ROOT) if path.is_relative_to(ROOT) else path}")
     return 0

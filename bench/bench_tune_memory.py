@@ -9,7 +9,7 @@ its peak resident memory (ru_maxrss), so the figure is what `mldt tune` needs at
 corpus, and the seconds the step took (comparable only within one run on a quiet machine).
 The first row, without training, is the loaded model alone.
 
-    .venv/bin/python bench/bench_tune_memory.py [--methods react mldt] [--caps none 4096 2048 1024]
+    .venv/bin/python bench/bench_tune_memory.py [--methods react mldt] [--caps 4096 2048 1024] [--out FILE]
 
 Writes results/bench/tune_memory.json. Nothing here is a test: the figures depend on the machine.
 """
@@ -83,7 +83,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--methods", nargs="+", default=["react", "mldt"],
                         help="corpora to measure (react has the longest examples)")
-    parser.add_argument("--caps", nargs="+", default=["none", "4096", "2048", "1024"])
+    # no "none" by default: ReAct's worst micro-batch in one pass needs over 22 GB in float32
+    parser.add_argument("--caps", nargs="+", default=["4096", "2048", "1024"])
     parser.add_argument("--precisions", nargs="+", choices=["fp32", "bf16"], default=None,
                         help="default: fp32, and bf16 where the CPU has bf16 units (as mldt tune picks)")
     parser.add_argument("--out", default=str(ROOT / "results" / "bench" / "tune_memory.json"))
@@ -106,6 +107,9 @@ def main(argv=None) -> int:
             rows.append(row)
             print(json.dumps(row), flush=True)
     out = Path(args.out)
+    if not rows:                               # no corpus: keep the figures already there
+        print(f"bench_tune_memory: nothing measured; {out} left as it was", file=sys.stderr)
+        return 0
     config = tune.TrainConfig()
     figures = {"benchmark": "bench_tune_memory", "threads": 1, "cpu_bf16": tune.cpu_has_bf16(),
                "config": {k: getattr(config, k) for k in ("batch_size", "max_len", "max_tasks", "precision")},
