@@ -186,6 +186,38 @@ def test_tasks_to_do_are_ordered_by_their_first_prompt_and_records_come_back_in_
     assert written == sorted(first, key=lambda i: (first[i], i))       # the order they were planned in
 
 
+def test_prompt_too_long_after_earlier_calls_keeps_what_those_calls_cost(tmp_path):
+    reference, task = reference_backend(TASKS, "mldt"), TASKS[0]
+    calls = mldt.reference_outputs(task, "mldt")
+    assert len(calls) >= 3
+    too_long = calls[2][1]                             # the third prompt of the task does not fit
+
+    def answer(prompt):
+        if prompt == too_long:
+            raise llm.PromptTooLong(9999, 2048)
+        return reference.complete(prompt, 256).text
+    record = evaluate.run_task(task, mldt.make_planner("mldt"), llm.ScriptedBackend(answer))
+    assert record["error_type"] == evaluate.PROMPT_TOO_LONG and record["plan"] == []
+    assert record["calls"] == 2 and not record["executable"]         # the two answered calls count
+
+
+def test_a_backend_failure_mid_run_writes_no_record_for_that_task_and_a_resume_retries_it(tmp_path):
+    reference = reference_backend(TASKS)
+    failing = TASKS[3].task_id
+
+    def answer(prompt):
+        if prompt == mldt.reference_outputs(TASKS[3], "embodied")[0][1]:
+            raise llm.TranscriptMissing("no such completion")
+        return reference.complete(prompt, 256).text
+    with pytest.raises(llm.TranscriptMissing):
+        evaluate.run(TASKS, mldt.make_planner("embodied"), llm.ScriptedBackend(answer), tmp_path, SETTINGS,
+                     progress=False)
+    done = [json.loads(line)["task_id"] for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    assert failing not in done and done == [t.task_id for t in TASKS[:3]]
+    resumed = evaluate.run(TASKS, mldt.make_planner("embodied"), reference, tmp_path, SETTINGS, progress=False)
+    assert [r["task_id"] for r in resumed] == [t.task_id for t in TASKS] and all(r["success"] for r in resumed)
+
+
 KILL_SCRIPT = textwrap.dedent("""
     import sys, time
     sys.path[:0] = [{root!r}, {tests!r}]
