@@ -186,6 +186,16 @@ def test_tasks_to_do_are_ordered_by_their_first_prompt_and_records_come_back_in_
     assert written == sorted(first, key=lambda i: (first[i], i))       # the order they were planned in
 
 
+def test_a_task_recorded_twice_is_refused(tmp_path):
+    planner, backend = mldt.make_planner("embodied"), reference_backend(TASKS)
+    evaluate.run(TASKS[:2], planner, backend, tmp_path, SETTINGS, progress=False)
+    path = tmp_path / "records.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines + lines[:1]) + "\n")          # e.g. two files joined by hand
+    with pytest.raises(evaluate.RunError, match=f"has task {TASKS[0].task_id} twice"):
+        evaluate.run(TASKS, planner, backend, tmp_path, SETTINGS, progress=False)
+
+
 def test_prompt_too_long_after_earlier_calls_keeps_what_those_calls_cost(tmp_path):
     reference, task = reference_backend(TASKS, "mldt"), TASKS[0]
     calls = mldt.reference_outputs(task, "mldt")

@@ -398,3 +398,17 @@ def test_select_tasks_keeps_whole_tasks_seeded_and_in_file_order():
     assert corpus.select_tasks(examples, groups, 9, seed=0) == examples
     with pytest.raises(corpus.TuneError, match="do not add up"):
         corpus.select_tasks(examples[:-1], groups, 2, seed=0)
+
+
+def test_auto_precision_follows_the_cpus_bf16_units():
+    pytest.importorskip("torch")
+    cpuinfo = Path("/proc/cpuinfo")
+    if not cpuinfo.exists():
+        pytest.skip("reads the CPU flags from /proc/cpuinfo (Linux)")
+    flags = set(cpuinfo.read_text().split())
+    if tune.cpu_has_bf16():                           # torch never claims units the CPU lacks
+        assert flags & {"avx512_bf16", "amx_bf16", "amx_tile"}
+    if "avx512_bf16" in flags:
+        assert tune.cpu_has_bf16()
+    assert tune.resolve_precision("auto") == ("bf16" if tune.cpu_has_bf16() else "fp32")
+    assert (tune.resolve_precision("fp32"), tune.resolve_precision("bf16")) == ("fp32", "bf16")
