@@ -551,13 +551,14 @@ def open_model(method: str, model: str | None, adapter: str | None = None, repla
     if method == "oracle":
         return None
     import llm
-    taken = sorted({"model", "adapter"} & set(settings or {}))
+    settings = settings or {}
+    taken = sorted({"model", "adapter"} & set(settings))
     if taken:
         raise llm.LLMError(f"--set {taken[0]}=...: give the {taken[0]} with --{taken[0]}")
     if replay:       # a model or adapter named picks one backend of a file that recorded several
         match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
-        return llm.open_backend(f"replay:{replay}", **match, **(settings or {}))
-    return llm.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **(settings or {}))
+        return llm.open_backend(f"replay:{replay}", **match, **settings)
+    return llm.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **settings)
 
 
 def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,

@@ -598,10 +598,7 @@ def _cmd_grade(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
-        name = Path(err.filename) if err.filename else None
-        if name and name.name.startswith(".") and name.suffix == ".tmp":   # write_atomic's temporary file
-            name = name.parent
-        where = f" {str(name)!r}" if name else ""
+        where = f" {str(err.filename)!r}" if err.filename else ""
         print(f"error: cannot read or write{where}: {err.strerror or err}", file=sys.stderr)
         return 1
     sys.stdout.write(text_json if args.json else text_md)

@@ -9,9 +9,9 @@ from pathlib import Path
 import pytest
 
 import evaluate
-import fetch
 import reproduce
 from test_evaluate import TASKS, reference_backend
+from test_llm import needs_model
 
 LOAD = {"indistribution": TASKS, "longtasks": TASKS[:3]}
 load = lambda dataset: [t.__class__(t.task_id, dataset, t.scene, t.goal, t.min_steps, t.meta)
@@ -122,8 +122,7 @@ def test_eval_command_reports_backend_errors_without_a_traceback(tmp_path, monke
     assert err.startswith("error: ") and fragment in err and "Traceback" not in err
 
 
-@pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
-                    reason="default model missing: run `make model`")
+@needs_model
 def test_eval_command_passes_backend_settings_and_records_them(tmp_path, capsys):
     run = tmp_path / "run"
     argv = ["eval", "--dataset", "indistribution", "--method", "mldt-task", "--limit", "1", "--stop-when-decided",

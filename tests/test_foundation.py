@@ -78,3 +78,15 @@ def test_greedy_generation_is_deterministic():
     first, second = generate(), generate()
     assert first.strip(), "the model produced no text"
     assert first == second
+
+
+def test_write_atomic_names_the_target_when_its_temporary_file_cannot_be_made(tmp_path, monkeypatch):
+    import tempfile
+
+    def refuse(prefix, suffix, dir):                 # root may write anywhere, so refuse by hand
+        raise PermissionError(13, "Permission denied", os.path.join(dir, prefix + "x1y2" + suffix))
+    monkeypatch.setattr(tempfile, "mkstemp", refuse)
+    target = tmp_path / "grades" / "alice.grade.md"
+    with pytest.raises(PermissionError) as caught:
+        fetch.write_atomic(target, "report")
+    assert caught.value.filename == str(target) and not target.exists()

@@ -105,17 +105,17 @@ def test_transcripts_command_summarises_a_store_and_refuses_a_missing_file(tmp_p
     assert not (tmp_path / "typo.jsonl.gz").exists()
 
 
-@pytest.mark.parametrize("argv, fragment", [
-    (["complete", "hi", "--set", "threads"], "write NAME=VALUE"),
-    (["complete", "hi", "--grammar", "absent.gbnf"], "cannot read the grammar file absent.gbnf"),
-    pytest.param(["complete", "hi", "--grammar", "bad.gbnf"], "rejected the grammar",   # the real default model
+@pytest.mark.parametrize("argv, code, fragment", [
+    (["complete", "hi", "--set", "threads"], 2, "write NAME=VALUE"),
+    (["complete", "hi", "--grammar", "absent.gbnf"], 2, "cannot read the grammar file absent.gbnf"),
+    pytest.param(["complete", "hi", "--grammar", "bad.gbnf"], 1, "rejected the grammar",   # the real default model
                  marks=needs_model),
 ])
-def test_complete_command_errors_are_messages(tmp_path, monkeypatch, capsys, argv, fragment):
+def test_complete_command_errors_are_messages(tmp_path, monkeypatch, capsys, argv, code, fragment):
     import cli
     monkeypatch.chdir(tmp_path)
     (tmp_path / "bad.gbnf").write_text("root ::= (")
-    assert cli.main(argv) in (1, 2)
+    assert cli.main(argv) == code
     captured = capsys.readouterr()
     assert captured.err.startswith("error: ") and fragment in captured.err and captured.out == ""
 
