@@ -157,9 +157,16 @@ def grown_limit(old: int | None, new: int | None) -> int | None:
 def read_manifest(path: Path, remedy: str) -> dict:
     """A run's manifest.json, or a RunError saying it is damaged and what to do (`remedy`)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
+        manifest = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RunError(f"{path} is not valid JSON ({err}); {remedy}") from None
+    shapes = {"settings": dict, "planner": dict, "backend": dict}
+    wrong = [key for key, kind in shapes.items() if not isinstance(manifest, dict)
+             or not isinstance(manifest.get(key), kind)]
+    if wrong or "name" not in manifest["planner"]:
+        raise RunError(f"{path} is not a run manifest (missing or malformed: "
+                       f"{', '.join(wrong) or 'planner.name'}); {remedy}")
+    return manifest
 
 
 def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:

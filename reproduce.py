@@ -45,6 +45,7 @@ LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-g
 TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
 SPOT_METHODS = (("mldt", 3), ("embodied", 3))
 STOP_WHEN_DECIDED = True   # the live run cuts what cannot change a score (mldt.py); its manifests say so
+RESTORE = "restore the shipped file (`git checkout -- data/transcripts`)"
 SPOT_CALLS = 2          # live calls per spot-checked task: keeps `make reproduce` to minutes on 2 cores
 
 
@@ -116,7 +117,7 @@ def shipped_runs(root: Path = TRANSCRIPTS_DIR) -> list[tuple[str, str, dict, Pat
     found = []
     for manifest_path in sorted(root.glob("*/*.manifest.json")) if root.exists() else []:
         dataset = manifest_path.name[: -len(".manifest.json")]
-        manifest = json.loads(manifest_path.read_text(encoding="utf-8"))
+        manifest = evaluate.read_manifest(manifest_path, RESTORE)
         transcript = root / manifest.get("transcript", "")
         if not manifest.get("transcript") or not transcript.is_file():
             raise RunError(f"{manifest_path} names the transcript {manifest.get('transcript')!r}, which is "
@@ -349,7 +350,7 @@ def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[P
             continue
         stores.add(store)
         target = out_root / run_dir.parent.name / f"{settings['dataset']}.manifest.json"
-        if target.is_file() and _covers(json.loads(target.read_text(encoding="utf-8")), manifest):
+        if target.is_file() and _covers(evaluate.read_manifest(target, RESTORE), manifest):
             continue                    # shipped already, or a fresh clone's run to a smaller --limit
         evaluate.write_json_atomic(target, {**manifest, "transcript": store})
         shipped.append(target)

@@ -274,8 +274,9 @@ def _parse(number: int, text: str, limits: Limits) -> Entry | Problem | None:
 
 
 def read_submission(path: str | os.PathLike, limits: Limits = LIMITS) -> Submission:
-    """Read and validate a submission file, streaming it under `limits`. Raises GradeError only
-    when the file cannot be read at all; everything wrong inside it becomes a Problem."""
+    """Read and validate a submission file, streaming it under `limits`. Raises SubmissionError only
+    when the file cannot be read (missing, not a regular file, a read error); everything wrong inside
+    it becomes a Problem."""
     path = Path(path)
     try:
         info = path.stat()
@@ -293,10 +294,14 @@ def read_submission(path: str | os.PathLike, limits: Limits = LIMITS) -> Submiss
         if not stat.S_ISREG(os.fstat(raw.fileno()).st_mode):
             raise SubmissionError(f"submission {path.name!r} is not a regular file")
         capped = _CappedReader(raw, limits.file_bytes)
-        for number, text in _lines(capped, limits, problems):
-            item = _parse(number, text, limits)
-            if isinstance(item, Entry):
-                entries.append(item)
-            elif item is not None:
-                problems.append(item)
+        try:
+            for number, text in _lines(capped, limits, problems):
+                item = _parse(number, text, limits)
+                if isinstance(item, Entry):
+                    entries.append(item)
+                elif item is not None:
+                    problems.append(item)
+        except OSError as err:                     # a disk or network-share error part-way through
+            raise SubmissionError(f"cannot read submission {path.name!r} after {capped.total} bytes: "
+                                  f"{err.strerror or err}") from None
     return Submission(path.name, capped.digest.hexdigest(), capped.total, tuple(entries), tuple(problems))

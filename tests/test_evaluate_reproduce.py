@@ -135,14 +135,19 @@ def test_eval_command_passes_backend_settings_and_records_them(tmp_path, capsys)
     assert "backend.repeat_penalty: 1.1 (in the run) -> 1.0 (now)" in capsys.readouterr().err
 
 
-def test_report_command_refuses_a_damaged_run_with_a_message(shipped, tmp_path, capsys):
-    root, dirs, *_ = shipped
+@pytest.mark.parametrize("text, message", [
+    ("{not json", "manifest.json is not valid JSON"),
+    ('{"settings": {}, "backend": {}}', "is not a run manifest (missing or malformed: planner)"),
+    ('{"settings": {}, "backend": {}, "planner": {}}', "is not a run manifest (missing or malformed: planner.name)"),
+    ("[1, 2]", "is not a run manifest (missing or malformed: settings, planner, backend)"),
+])
+def test_report_command_refuses_a_damaged_run_with_a_message(shipped, tmp_path, capsys, text, message):
     damaged = tmp_path / "runs" / "broken"
     damaged.mkdir(parents=True)
-    (damaged / "manifest.json").write_text("{not json")
+    (damaged / "manifest.json").write_text(text)
     args = parser().parse_args(["report", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "rep")])
     assert args.run(args) == 2
-    assert "manifest.json is not valid JSON" in capsys.readouterr().err
+    assert message in capsys.readouterr().err
     assert not (tmp_path / "rep").exists()
 
 
@@ -214,6 +219,15 @@ def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     _, got = evaluate.load_run(replayed[0])
     assert sorted(r["task_id"] for r in got) == [t.task_id for t in TASKS[:4]]
+
+
+def test_a_damaged_shipped_manifest_is_refused_with_the_remedy(shipped):
+    root, dirs, files, _ = shipped
+    files[0].write_text('{"transcript": "smollm2-135m.jsonl.gz"}')
+    with pytest.raises(evaluate.RunError, match="is not a run manifest .*`git checkout -- data/transcripts`"):
+        reproduce.replay_shipped(root / "reproduce", root / "transcripts", progress=False, load=load)
+    with pytest.raises(evaluate.RunError, match="is not a run manifest"):     # nor shipped over
+        reproduce.ship(root / "live", root / "transcripts")
 
 
 def test_the_live_plan_picks_rows_and_methods(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 from pathlib import Path
 
 import pytest
@@ -65,6 +66,9 @@ def test_grade_a_folder_prints_the_leaderboard(tasks, tmp_path, capsys):
 @pytest.mark.parametrize("argv, fragment", [
     (["grade", "absent.jsonl", "--dataset", "indistribution"], "cannot read submission 'absent.jsonl'"),
     (["grade", "x.jsonl", "--dataset", "indistribution,mars"], "unknown dataset 'mars'"),
+    pytest.param(["grade", "/proc/self/mem", "--dataset", "indistribution"], "after 0 bytes: Input/output error",
+                 marks=pytest.mark.skipif(not os.path.exists("/proc/self/mem"), reason="no /proc here"),
+                 id="read-error"),
     (["export", "--dataset", "indistribution", "--method", "mldt", "--demos", "3"], "cannot be exported ahead"),
     (["export", "--dataset", "indistribution", "--method", "react", "--demos", "-1"], "0 or more"),
 ])

@@ -240,6 +240,9 @@ def test_unreadable_paths_are_errors_not_crashes(tmp_path):
         os.mkfifo(fifo)
         with pytest.raises(SubmissionError, match="not a regular file"):
             read_submission(fifo)               # would block forever if opened
+    if os.path.exists("/proc/self/mem"):        # a regular file whose first read fails with EIO
+        with pytest.raises(SubmissionError, match="cannot read submission 'mem' after 0 bytes: Input/output"):
+            read_submission("/proc/self/mem")
 
 
 def test_documented_limits_hold_a_generous_honest_submission(tmp_path):

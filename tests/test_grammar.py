@@ -16,8 +16,8 @@ from hypothesis import given, settings, strategies as st
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import fetch  # noqa: E402
 import grammar  # noqa: E402
+from test_llm import needs_model  # noqa: E402
 
 FIXTURE = ROOT.parent / "shared" / "fixtures" / "virtualhome" / "TrimmedTestScene1_file1003_2.json"
 OBJECTS = [("kitchencabinet", 131), ("plate", 333), ("plate", 336), ("kitchen", 50), ("kitchentable", 123),
@@ -183,8 +183,7 @@ def _cases() -> dict[str, tuple[str, str]]:
     return cases
 
 
-@pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
-                    reason="default model missing: run `make model`")
+@needs_model
 def test_every_grammar_generates_with_llama_cpp(tmp_path):
     cases = _cases()
     (tmp_path / "cases.json").write_text(json.dumps(cases))
