@@ -90,7 +90,7 @@ def from_runs(root: Path) -> dict:
     """The same figures from the run directories under `root` (the live run's), one entry per run
     name; model time as `dataset_row` counts it, and the hours left to finish each set's
     datagen.TEST_SIZE test tasks at its mean time per task so far (a set not started yet at the
-    run's mean over the sets it has)."""
+    run's mean over the sets it has, times `set_scales`: how much slower that set runs elsewhere)."""
     import datagen
     grouped: dict = {}
     for run_dir in evaluate.find_runs(root):
@@ -99,15 +99,30 @@ def from_runs(root: Path) -> dict:
             row = dataset_row(records)
             row["seconds_left"] = max(datagen.TEST_SIZE - row["tasks"], 0) * row["seconds_per_task"]
             grouped.setdefault(run_dir.parent.name, {})[run_dir.name] = row
-    methods = {}
+    methods, scales = {}, set_scales(grouped)
     for name, rows in sorted(grouped.items()):
         entry = methods[name] = method_entry(rows)
         entry["unstarted_sets"] = [d for d in evaluate.DATASETS if d not in rows]
-        unstarted_s = len(entry["unstarted_sets"]) * datagen.TEST_SIZE * entry["seconds_per_task"]
+        entry["unstarted_scale"] = {d: scales.get(d, 1.0) for d in entry["unstarted_sets"]}
+        unstarted_s = sum(entry["unstarted_scale"].values()) * datagen.TEST_SIZE * entry["seconds_per_task"]
         entry["hours_left"] = (sum(r["seconds_left"] for r in rows.values()) + unstarted_s) / 3600
     return {"runs": str(root.relative_to(evaluate.ROOT)) if root.is_relative_to(evaluate.ROOT) else root.name,
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
             "methods": methods}
+
+
+def set_scales(grouped: dict) -> dict:
+    """dataset -> its time per task over the mean of the other sets of the same run, averaged over
+    the runs that have it and another set (LongTasks run several times slower than the rest)."""
+    ratios: dict = {}
+    for rows in grouped.values():
+        for dataset, row in rows.items():
+            others = [r for d, r in rows.items() if d != dataset]
+            if others:
+                mean = sum(r["seconds_per_task"] * r["tasks"] for r in others) / sum(r["tasks"] for r in others)
+                if mean > 0:
+                    ratios.setdefault(dataset, []).append(row["seconds_per_task"] / mean)
+    return {d: sum(values) / len(values) for d, values in sorted(ratios.items())}
 
 
 def shared_prefix(a: list[int], b: list[int]) -> int:

@@ -42,6 +42,22 @@ def test_from_runs_estimates_the_tasks_left_from_each_sets_mean(tmp_path, bench_
     assert entry["hours_left"] == pytest.approx((980 + 1940 + 2 * 100 * 16) / 3600)
 
 
+def test_an_unstarted_set_counts_as_slower_as_it_runs_in_other_runs(tmp_path, bench_eval):
+    # run "a" has both sets (longtasks twice as slow as indistribution), run "b" only indistribution
+    for name, dataset, seconds in (("a", "indistribution", 10.0), ("a", "longtasks", 20.0),
+                                   ("b", "indistribution", 30.0)):
+        run_dir = tmp_path / name / dataset
+        evaluate.evaluate_dataset(dataset, "oracle", None, run_dir, limit=2, progress=False)
+        records = [json.loads(line) for line in (run_dir / "records.jsonl").read_text().splitlines()]
+        (run_dir / "records.jsonl").write_text("".join(
+            json.dumps({**r, "llm_seconds": seconds, "kit_seconds": 0.0}) + "\n" for r in records))
+    methods = bench_eval.from_runs(tmp_path)["methods"]
+    b = methods["b"]
+    assert b["unstarted_scale"] == {"novelscenes": 1.0, "noveltasks": 1.0, "longtasks": pytest.approx(2.0)}
+    assert b["hours_left"] == pytest.approx((98 * 30 + 2 * 100 * 30 + 100 * 30 * 2.0) / 3600)
+    assert methods["a"]["unstarted_scale"] == {"novelscenes": 1.0, "noveltasks": 1.0}
+
+
 def test_a_finished_set_has_nothing_left(tmp_path, bench_eval):
     evaluate.evaluate_dataset("indistribution", "oracle", None, tmp_path / "oracle-run" / "indistribution",
                               progress=False)
