@@ -160,12 +160,12 @@ def read_manifest(path: Path, remedy: str) -> dict:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RunError(f"{path} is not valid JSON ({err}); {remedy}") from None
-    shapes = {"settings": dict, "planner": dict, "backend": dict}
-    wrong = [key for key, kind in shapes.items() if not isinstance(manifest, dict)
-             or not isinstance(manifest.get(key), kind)]
-    if wrong or "name" not in manifest["planner"]:
-        raise RunError(f"{path} is not a run manifest (missing or malformed: "
-                       f"{', '.join(wrong) or 'planner.name'}); {remedy}")
+    sections = manifest if isinstance(manifest, dict) else {}
+    wrong = [key for key in ("settings", "planner", "backend") if not isinstance(sections.get(key), dict)]
+    if not wrong and "name" not in manifest["planner"]:
+        wrong = ["planner.name"]
+    if wrong:
+        raise RunError(f"{path} is not a run manifest (missing or malformed: {', '.join(wrong)}); {remedy}")
     return manifest
 
 

@@ -117,9 +117,9 @@ def set_scales(grouped: dict) -> dict:
     ratios: dict = {}
     for rows in grouped.values():
         for dataset, row in rows.items():
-            others = [r for d, r in rows.items() if d != dataset]
+            others = {d: r for d, r in rows.items() if d != dataset}
             if others:
-                mean = sum(r["seconds_per_task"] * r["tasks"] for r in others) / sum(r["tasks"] for r in others)
+                mean = method_entry(others)["seconds_per_task"]
                 if mean > 0:
                     ratios.setdefault(dataset, []).append(row["seconds_per_task"] / mean)
     return {d: sum(values) / len(values) for d, values in sorted(ratios.items())}
