@@ -290,6 +290,15 @@ def test_metrics_follow_the_papers_definitions():
     assert m["llm_seconds"] == 0.5 and m["calls"] == 1.0
 
 
+def test_a_task_is_runaway_when_any_completion_ran_to_its_token_cap():
+    capped = [{"finish_reason": "stop"}, {"finish_reason": "length"}, {"finish_reason": "length"}]
+    records = [dict(record(False, True), outputs=capped),
+               dict(record(True, True), outputs=[{"finish_reason": "stop"}, {"finish_reason": "decided"}]),
+               dict(record(False, False, error="missing_step"), outputs=[{"finish_reason": "length"}]),
+               record(True, True)]                                    # an oracle record has no outputs
+    assert evaluate.metrics(records)["runaway"] == 2
+
+
 def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
     records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
     m = evaluate.metrics(records)
