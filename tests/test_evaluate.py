@@ -299,6 +299,12 @@ def test_a_task_is_runaway_when_any_completion_ran_to_its_token_cap():
     assert evaluate.metrics(records)["runaway"] == 2
 
 
+def test_only_executable_tasks_with_no_step_count_as_empty_plans():
+    records = [dict(record(False, True), plan=[]), dict(record(True, True), plan=["[walk] <sink> (1)"]),
+               dict(record(False, False, error="prompt_too_long"), plan=[]), record(False, True)]
+    assert evaluate.metrics(records)["empty_plans"] == 1
+
+
 def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
     records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
     m = evaluate.metrics(records)
