@@ -295,7 +295,7 @@ def test_a_task_is_runaway_when_any_completion_ran_to_its_token_cap():
     records = [dict(record(False, True), outputs=capped),
                dict(record(True, True), outputs=[{"finish_reason": "stop"}, {"finish_reason": "decided"}]),
                dict(record(False, False, error="missing_step"), outputs=[{"finish_reason": "length"}]),
-               record(True, True)]                                    # an oracle record has no outputs
+               record(True, True)]                                    # a record without an outputs field
     assert evaluate.metrics(records)["runaway"] == 2
 
 
