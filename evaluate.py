@@ -446,7 +446,7 @@ def percent(part: int, whole: int) -> float:
 def metrics(records: Sequence[dict]) -> dict:
     """SR and Exe (percent, the paper's definitions), goal-condition recall (micro and per-task mean),
     the error breakdown (tasks per error type), runaway tasks (a completion that ran to its token cap,
-    finish_reason "length"), executable tasks whose plan is empty, and means of calls, tokens and
+    finish_reason "length"), loop-stopped tasks (a completion the runaway stop ended, "loop"), executable tasks whose plan is empty, and means of calls, tokens and
     seconds per task."""
     n = len(records)
     met = sum(min(m, r) for rec in records for m, r in rec["goal_status"].values())
@@ -464,6 +464,7 @@ def metrics(records: Sequence[dict]) -> dict:
             "gcr_mean": 100.0 * mean("gcr") if n else float("nan"),
             "errors": dict(sorted(errors.items())),
             "runaway": sum(any(o.get("finish_reason") == "length" for o in r.get("outputs", [])) for r in records),
+            "loops": sum(any(o.get("finish_reason") == "loop" for o in r.get("outputs", [])) for r in records),
             "empty_plans": sum(bool(r["executable"]) and r.get("plan") == [] for r in records),
             "calls": mean("calls"), "tokens_in": mean("tokens_in"), "tokens_out": mean("tokens_out"),
             "seconds": mean("seconds"), "llm_seconds": mean("llm_seconds"),

@@ -21,6 +21,7 @@ too (llama-cpp-python feeds only generated ones) and `penalty_last_n=-1` covers 
 from __future__ import annotations
 
 import atexit
+import codecs
 import collections
 import contextlib
 import ctypes
@@ -40,6 +41,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import fetch
+import runaway
 
 DEFAULT_N_CTX = 8192          # SmolLM2's training context; MLDT prompts with demos run 1-3k tokens
 
@@ -283,7 +285,8 @@ class LlamaBackend(Backend):
                  adapter_scale: float = 1.0, n_ctx: int = DEFAULT_N_CTX, threads: int | None = None,
                  threads_batch: int | None = None, n_batch: int = 512, temperature: float = 0.0,
                  top_k: int = 40, top_p: float = 0.95, min_p: float = 0.05, repeat_penalty: float = 1.0,
-                 penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None):
+                 penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None,
+                 loop_stop: bool = True):
         if n_ctx < 16:
             raise LLMError(f"n_ctx={n_ctx} is too small; use the model's context or a few thousand tokens")
         if penalty_last_n == 0 or penalty_last_n < -1:
@@ -314,6 +317,9 @@ class LlamaBackend(Backend):
             "adapter_scale": float(adapter_scale) if adapter_path else None,
             "n_ctx": self.n_ctx, **self.sampling, "penalty_last_n": self.penalty_last_n, "seed": self.seed,
         }
+        self.loop_stop = bool(loop_stop)
+        if self.loop_stop:                 # absent when off: the identities recorded before it existed
+            self._identity["loop_stop"] = runaway.RULE
         self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
         self._grammars: dict[str, Any] = {}
 
@@ -409,30 +415,62 @@ class LlamaBackend(Backend):
                        repeat_penalty=self.sampling["repeat_penalty"])
         try:
             if until is not None:
-                text, reason = self._stream_until(tokens, request, until)
+                text, reason = self._stream(tokens, request, until)
                 done = len(self.llama.tokenize(text.encode("utf-8"), add_bos=False)) if text else 0
                 return Completion(text, len(tokens), done, time.perf_counter() - start, reason, key)
+            if self.loop_stop:
+                from llama_cpp import StoppingCriteriaList
+                request["stopping_criteria"] = StoppingCriteriaList([self._loop_seen(len(tokens), stop)])
             out = llama.create_completion(tokens, **request)
         finally:
             llama.__dict__.pop("_init_sampler", None)
         choice, usage = out["choices"][0], out["usage"]
-        return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - start, choice["finish_reason"] or "stop", key)
+        text, reason = choice["text"], choice["finish_reason"] or "stop"
+        if self.loop_stop and (end := runaway.loop_end(text)) is not None:
+            text, reason = text[:end], "loop"
+        return Completion(text, usage["prompt_tokens"], usage["completion_tokens"],
+                          time.perf_counter() - start, reason, key)
 
-    def _stream_until(self, tokens: list[int], request: dict, until: Until) -> tuple[str, str]:
-        """Stream the completion and stop at the first newline after which `until` holds. The
-        streamed pieces join to the text a plain call returns (llama-cpp-python holds back what
-        could begin a stop sequence), so the cut is the one `cut_when_decided` finds in it."""
+    def _loop_seen(self, prompt_tokens: int, stop: Sequence[str]) -> Callable:
+        """A llama-cpp-python stopping criterion that ends generation once the text so far holds a
+        loop (runaway.py) whose end no stop sequence can still come before: it fires only when the
+        loop ends at least one stop sequence's length before the end of the text, and no stop
+        sequence lies in between. `complete` then cuts the text where the loop ends, which is exactly
+        where the rule cuts the full completion (the text is a prefix of it)."""
+        watch, decoder = runaway.LoopWatch(), codecs.getincrementaldecoder("utf-8")(errors="ignore")
+        state = {"seen": prompt_tokens, "text": ""}
+        margin = max((len(s) for s in stop), default=1) - 1
+
+        def criterion(input_ids, logits) -> bool:
+            new = [int(token) for token in input_ids[state["seen"]:]]
+            state["seen"] = len(input_ids)
+            piece = decoder.decode(self.llama.detokenize(new)) if new else ""
+            state["text"] += piece
+            end = watch.feed(piece)
+            text = state["text"]
+            return end is not None and end + margin <= len(text) and _cut_at_stop(text[:end + margin], stop) == \
+                text[:end + margin]
+        return criterion
+
+    def _stream(self, tokens: list[int], request: dict, until: Until | None) -> tuple[str, str]:
+        """Stream the completion and stop at the first newline after which `until` holds, or where
+        the runaway rule first sees a loop (with `loop_stop`), whichever comes first. The streamed
+        pieces join to the text a plain call returns (llama-cpp-python holds back what could begin a
+        stop sequence), so the cut is the one `cut_when_decided` and `runaway.loop_end` find in it."""
         stream = self.llama.create_completion(tokens, stream=True, **request)
+        watch = runaway.LoopWatch() if self.loop_stop else None
         text, reason, checked = "", "stop", 0
         try:
             for chunk in stream:
                 choice = chunk["choices"][0]
                 text += choice["text"]
                 reason = choice.get("finish_reason") or reason
-                cut = cut_when_decided(text, until, checked)
-                if cut is not None:
-                    return cut, "decided"
+                decided = cut_when_decided(text, until, checked) if until is not None else None
+                loop = watch.feed(choice["text"]) if watch is not None else None
+                if decided is not None and (loop is None or len(decided) <= loop):
+                    return decided, "decided"
+                if loop is not None:
+                    return text[:loop], "loop"
                 checked = text.rfind("\n") + 1
         finally:
             stream.close()
@@ -659,7 +697,7 @@ class ReplayBackend(Backend):
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         key = self.key(prompt, max_tokens, stop, grammar, until)
-        record = self.store.get(key)
+        record = self.store.get(key) or self._full_answer(prompt, max_tokens, stop, grammar, until)
         if record is not None and "error" in record:
             error = record["error"]
             raise PromptTooLong(error["tokens"], error["n_ctx"], error["message"])
@@ -675,6 +713,21 @@ class ReplayBackend(Backend):
             f"{len(self.store.identities())} backend(s)): the run's prompts or settings differ from the "
             "recorded ones. Re-record it, or pass live=SPEC (e.g. live=smollm2-135m) to compute and "
             "record what is missing.")
+
+    def _full_answer(self, prompt, max_tokens, stop, grammar, until) -> dict | None:
+        """For a backend with the runaway stop: the completion the same backend without it recorded,
+        cut where the rule first sees a loop (the text a live call stops at: decoding is greedy).
+        Its token count and seconds stay those of the recorded full completion."""
+        if "loop_stop" not in self._identity:
+            return None
+        full = {k: v for k, v in self._identity.items() if k != "loop_stop"}
+        record = self.store.get(transcript_key(full, prompt, max_tokens, stop, grammar, until))
+        if record is None or "error" in record:
+            return record
+        end = runaway.loop_end(record["text"])
+        if end is not None and (end < len(record["text"]) or record["finish_reason"] != "decided"):
+            record = {**record, "text": record["text"][:end], "finish_reason": "loop"}
+        return record
 
     def close(self):
         if self.fallback is not None:

@@ -184,13 +184,14 @@ def error_types(cells: dict) -> list[str]:
 def error_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     """Share of tasks (percent, pooled) that ended on each error type; executable = no error."""
     types = error_types(cells)
-    header = (["method", "configuration", "tasks", "executable %", "empty plan %", "runaway %"]
+    header = (["method", "configuration", "tasks", "executable %", "empty plan %", "runaway %", "loop-stopped %"]
               + [f"{t} %" for t in types])
     rows = []
     for key in ordered_keys(cells):
         m = metrics(pooled(cells, key))
         rows.append([key[0], key[1], str(m["n"]), fmt(m["exe"]),
-                     fmt(evaluate.percent(m["empty_plans"], m["n"])), fmt(evaluate.percent(m["runaway"], m["n"]))]
+                     fmt(evaluate.percent(m["empty_plans"], m["n"])), fmt(evaluate.percent(m["runaway"], m["n"])),
+                     fmt(evaluate.percent(m["loops"], m["n"]))]
                     + [fmt(evaluate.percent(m["errors"].get(t, 0), m["n"])) for t in types])
     return header, rows
 
@@ -423,7 +424,9 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
          error_table(cells), "A task has at most one error: execution stops at the first failing step. "
          "prompt_too_long: the prompt did not fit the model's context (no plan). empty plan: executable "
          "tasks whose plan has no step (counted executable, as in the paper). runaway: tasks with a "
-         "completion that ran to its token cap (finish_reason length), whatever the task's outcome."),
+         "completion that ran to its token cap (finish_reason length), whatever the task's outcome. "
+         "loop-stopped: tasks with a completion the runaway stop ended once it repeated itself (finish_reason "
+         "loop, runaway.py), which never changes an outcome on the shipped runs (bench/runaway_proof.py)."),
         ("costs", "Goal-condition recall and cost per task, pooled", cost_table(cells),
          "GCR (micro): met goal conditions / all goal conditions over all tasks; task mean: the mean of "
          "per-task recall. Calls, tokens and seconds are means per task: seconds is the wall time of "

@@ -177,7 +177,8 @@ def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, 
                 continue
             manifest, transcript = shipped[(name, dataset)]
             if adapter not in backends:
-                backends[adapter] = live or evaluate.open_model(method, model, adapter)
+                # the shipped completions are full ones: compare them with the model's, not with loop-cut ones
+                backends[adapter] = live or evaluate.open_model(method, model, adapter, settings={"loop_stop": False})
             checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls_per_task)
             cut = manifest["planner"].get("stop_when_decided")
             planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False),

@@ -1,0 +1,76 @@
+"""The runaway stop: end a completion once its text is caught in a loop.
+
+A small model that loses its way often repeats itself until its token cap: the same line, the same
+phrase, a counter that never ends. Every character generated after the loop is visible is wasted, and
+at long contexts it is the slowest text of all. The rule (`RULE`, part of a backend's identity when it
+is on, so its completions are never mixed with full ones):
+
+    the text ends with the same block of MIN_BLOCK..MAX_BLOCK characters repeated REPEATS times in a
+    row, and the repeats span at least MIN_SPAN characters (a short block must repeat more often)
+
+It is checked after every character, so the cut is a property of the text alone, not of how the
+model's tokens split it: cutting a full completion afterwards (`loop_end(text)`) gives exactly the text
+a live run stops at (`LoopWatch.feed`, chunk by chunk), since greedy decoding makes the live text a
+prefix of the full one. Such a completion ends with finish_reason "loop". `bench/runaway_proof.py`
+checks on every shipped completion that the cut never changes a task's outcome (docs/results.md).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+RULE = "loop-v1"          # names the rule and its constants; change it with any of them
+MIN_BLOCK = 8             # characters: a shorter block is ordinary text ("....", "==")
+MAX_BLOCK = 256           # characters: the longest repeated block looked for
+REPEATS = 3
+MIN_SPAN = 512            # characters: a model may stutter a phrase a few times and then go on
+
+
+class LoopWatch:
+    """Watches a text grow and says where it first ends in a loop.
+
+    `feed(piece)` appends `piece` and returns the length of the shortest prefix of the whole text
+    that ends with a repeated block, if that prefix ends inside `piece` (else None). Once it has
+    answered, the watch is done and answers the same for every later piece."""
+
+    def __init__(self):
+        self._codes = np.zeros(1024, dtype=np.int32)
+        self._size = 0
+        self._blocks = np.arange(MIN_BLOCK, MAX_BLOCK + 1)
+        # _run[i]: how many characters in a row equal the one _blocks[i] characters before them
+        self._run = np.zeros(len(self._blocks), dtype=np.int64)
+        # a run of k characters equal to those a block before means the last k + block characters repeat
+        self._need = np.maximum((REPEATS - 1) * self._blocks, MIN_SPAN - self._blocks)
+        self.end: int | None = None
+
+    def feed(self, piece: str) -> int | None:
+        if self.end is not None:
+            return self.end
+        for char in piece:
+            self._push(ord(char))
+            usable = self._blocks[: max(0, min(len(self._blocks), self._size - MIN_BLOCK))]
+            if not len(usable):
+                continue
+            n = len(usable)
+            same = self._codes[self._size - 1 - usable] == self._codes[self._size - 1]
+            self._run[:n] = np.where(same, self._run[:n] + 1, 0)
+            if (self._run[:n] >= self._need[:n]).any():
+                self.end = self._size
+                return self.end
+        return None
+
+    def _push(self, code: int) -> None:
+        if self._size == len(self._codes):
+            self._codes = np.concatenate([self._codes, np.zeros_like(self._codes)])
+        self._codes[self._size] = code
+        self._size += 1
+
+
+def loop_end(text: str) -> int | None:
+    """The length of the shortest prefix of `text` that ends in a loop, or None."""
+    return LoopWatch().feed(text)
+
+
+def cut(text: str) -> tuple[str, bool]:
+    """(text up to where the loop is first visible, whether it was cut)."""
+    end = loop_end(text)
+    return (text, False) if end is None else (text[:end], True)

@@ -1,0 +1,127 @@
+"""The runaway stop (runaway.py): where it cuts, that a live cut is the cut of the full text, and that
+the text a model should write is never cut."""
+from __future__ import annotations
+
+import gzip
+import json
+import random
+
+import pytest
+from hypothesis import given, settings, strategies as st
+
+import fetch
+import llm
+import runaway
+from runaway import MIN_SPAN, loop_end
+
+needs_model = pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
+                                 reason="default model missing: run `make model`")
+LINE = "grab plate(id:1) in cabinet(id:2)\n"          # 34 characters
+
+
+def test_a_repeated_block_is_cut_once_it_spans_the_minimum():
+    text = "# plan: " + LINE * 40                        # (a prefix that does not end like LINE)
+    end = loop_end(text)
+    assert end == len("# plan: ") + MIN_SPAN
+    assert loop_end(text[:end - 1]) is None and runaway.cut(text) == (text[:end], True)
+
+
+def test_a_long_block_must_repeat_three_times():
+    block = "".join(chr(ord("a") + i % 26) + str(i) for i in range(90))[:runaway.MAX_BLOCK]
+    assert len(block) == runaway.MAX_BLOCK
+    assert loop_end(block * 2 + block[:-1]) is None
+    assert loop_end(block * 3) == 3 * len(block)
+
+
+def test_a_stutter_the_model_recovers_from_is_kept():
+    stutter = "# the goal is to put one plate in cabinet" + " and switch on stove" * 20 + "\n"
+    text = stutter + "grab plate(id:1) in cabinet(id:2)\nput plate(id:1) in cabinet(id:57)\n"
+    assert len(stutter) > 400 and loop_end(text) is None
+    assert runaway.cut(text) == (text, False)
+
+
+def test_short_blocks_are_ordinary_text():
+    assert loop_end("=" * (MIN_SPAN - 1)) is None
+    assert loop_end("ab" * 1000) == MIN_SPAN          # a loop all the same, once it is long enough
+
+
+@settings(max_examples=60, deadline=None, derandomize=True)
+@given(st.lists(st.sampled_from(["grab ", "plate", "(id:1)", "\n", "x", LINE, "é", "put one "]), max_size=160),
+       st.lists(st.integers(min_value=0, max_value=4000), max_size=12))
+def test_feeding_the_text_in_pieces_cuts_where_the_whole_text_is_cut(parts, splits):
+    text = "".join(parts)
+    watch, answers, start = runaway.LoopWatch(), [], 0
+    for at in sorted(set(min(s, len(text)) for s in splits)) + [len(text)]:
+        answers.append(watch.feed(text[start:at]))
+        start = at
+    found = [a for a in answers if a is not None]
+    assert (found[0] if found else None) == loop_end(text)
+
+
+def test_what_the_demos_show_a_model_is_never_cut():
+    """The demo pools hold the answers a perfect model writes (prompts and all): none is a loop."""
+    rng = random.Random(0)
+    for pool in ("action", "embodied", "goal-action", "react", "task", "task-action"):
+        with gzip.open(fetch.ROOT / "data" / "demos" / f"{pool}.jsonl.gz", "rt", encoding="utf-8") as handle:
+            demos = [json.loads(line)["content"] for line in handle]
+        for demo in rng.sample(demos, 25):
+            assert loop_end(demo) is None, (pool, demo[:200])
+
+
+def _store_with(tmp_path, identity, entries):
+    store = llm.TranscriptStore(tmp_path / "t.jsonl.gz")
+    ident_id = store.add_identity(identity)
+    for prompt, text, reason, until in entries:
+        key = llm.transcript_key(identity, prompt, 64, (), None, until)
+        store.add(key, ident_id, prompt, 64, (), None, llm.Completion(text, 3, 40, 1.5, reason, key))
+    return store
+
+
+def test_a_replay_with_the_stop_answers_from_full_completions_cut(tmp_path):
+    full = {"kind": "llama.cpp", "model": "m.gguf", "n_ctx": 64}
+    looped = "# plan\n" + LINE * 40
+    decided_at_loop = "abcdefg\n" * (MIN_SPAN // 8)       # the loop ends with the newline that decides
+    until = llm.Until("u", lambda text: False)
+    store = _store_with(tmp_path, full, [("p1", looped, "length", None), ("p2", "walk kitchen\n", "stop", None),
+                                         ("p3", decided_at_loop, "decided", until)])
+    replay = llm.ReplayBackend(store, identity={**full, "loop_stop": runaway.RULE})
+    cut = replay.complete("p1", 64)
+    assert (cut.text, cut.finish_reason) == (looped[:loop_end(looped)], "loop")
+    assert cut.key == replay.key("p1", 64) != llm.transcript_key(full, "p1", 64)
+    assert (replay.complete("p2", 64).text, replay.complete("p2", 64).finish_reason) == ("walk kitchen\n", "stop")
+    assert loop_end(decided_at_loop) == len(decided_at_loop)
+    assert replay.complete("p3", 64, until=until).finish_reason == "decided"
+    with pytest.raises(llm.TranscriptMissing):      # a backend without the stop never gets cut answers
+        llm.ReplayBackend(store, identity={**full, "n_ctx": 32, "loop_stop": runaway.RULE}).complete("p1", 64)
+    assert llm.ReplayBackend(store, identity=full).complete("p1", 64).text == looped
+
+
+@pytest.fixture(scope="module")
+def backends():
+    if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None:
+        pytest.skip("default model missing: run `make model`")
+    return (llm.open_backend("smollm2-135m", n_ctx=2048),
+            llm.open_backend("smollm2-135m", n_ctx=2048, loop_stop=False))
+
+
+@needs_model
+def test_the_live_stop_ends_where_the_rule_cuts_the_full_completion(backends):
+    on, off = backends
+    prompt, stop = LINE * 8, ("\n\n",)
+    assert on.identity()["loop_stop"] == runaway.RULE and "loop_stop" not in off.identity()
+    full = off.complete(prompt, 300, stop=stop)
+    end = loop_end(full.text)
+    assert end is not None and full.finish_reason == "length"
+    cut = on.complete(prompt, 300, stop=stop)
+    assert (cut.text, cut.finish_reason) == (full.text[:end], "loop")
+    assert cut.tokens_out < full.tokens_out
+    streamed = on.complete(prompt, 300, stop=stop, until=llm.Until("never", lambda text: False))
+    assert (streamed.text, streamed.finish_reason) == (full.text[:end], "loop")
+
+
+@needs_model
+def test_an_answer_without_a_loop_is_the_same_with_the_stop(backends):
+    on, off = backends
+    prompt = "grab milk(id:401) in fridge(id:140)\n"
+    first, second = on.complete(prompt, 24), off.complete(prompt, 24)
+    assert (first.text, first.tokens_out, first.finish_reason) == (second.text, second.tokens_out, second.finish_reason)
