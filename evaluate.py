@@ -626,7 +626,7 @@ def register(subparsers) -> None:
     which.add_argument("--method", choices=METHOD_NAMES)
     which.add_argument("--planner", metavar="FILE.py:Class|module:Class",
                        help="a planner plugin; this IMPORTS AND RUNS that code with your rights "
-                            "(see the README: run students' code in a throwaway container or account)")
+                            "(see docs/grading.md: run students' code in a throwaway container or account)")
     p.add_argument("--model", help=f"a model alias, a .gguf path or an http(s):// URL (default {DEFAULT_MODEL}); "
                                    "with --replay, it picks one backend of a file that recorded several")
     p.add_argument("--adapter", help="LoRA adapter (.gguf)")

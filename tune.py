@@ -107,13 +107,13 @@ class TrainConfig:
 
 # Embodied and ReAct have one example per task and MLDT-task about 1.3, so one epoch over 300 tasks
 # at an effective batch of 16 gave them 19-24 optimizer steps against MLDT's 180: their first
-# adapters still wrote one endless line or repeated a comment (README, "Fine-tuning"). An effective
-# batch of 4 gives them 75-95 steps for the same tokens and time. Embodied still fell short at one
-# epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 -> 0.040) gave it its first
-# successes (README, "More epochs, measured for Embodied"), so it trains for two. So does ReAct:
-# at one epoch its comments looped to the context limit on a third of the tasks; two epochs (dev
-# loss 0.059 -> 0.020) made the loops rare and raised its SR from 2 to 9 of the 62 test tasks both
-# adapters ran (README, "More epochs, measured for ReAct").
+# adapters still wrote one endless line or repeated a comment (docs/finetuning.md, "Optimizer
+# steps"). An effective batch of 4 gives them 75-95 steps for the same tokens and time. Embodied
+# still fell short at one epoch (SR 0 % on the test sets); two epochs (150 steps, dev loss 0.082 ->
+# 0.040) gave it its first successes (docs/results.md, "More epochs: Embodied"), so it trains for
+# two. So does ReAct: at one epoch its comments looped to the context limit on a third of the tasks;
+# two epochs (dev loss 0.059 -> 0.020) made the loops rare and raised its SR from 2 to 9 of the 62
+# test tasks both adapters ran (docs/results.md, "More epochs: ReAct").
 METHOD_DEFAULTS: dict[str, dict] = {"embodied": {"grad_accum": 1, "epochs": 2.0},
                                     "react": {"grad_accum": 1, "epochs": 2.0},
                                     "mldt-task": {"grad_accum": 1}}
@@ -147,7 +147,7 @@ def require_train_extra() -> None:
         import transformers  # noqa: F401
     except ImportError as err:
         raise TuneError(f"training needs the [train] extra ({err.name} is missing): "
-                        "pip install -e '.[train]' (see the README for a CPU-only torch)") from None
+                        "pip install -e '.[train]' (a CPU-only torch: docs/finetuning.md)") from None
 
 
 def cpu_has_bf16() -> bool:
@@ -702,7 +702,7 @@ def cmd_tune(args) -> int:
 CONFIG_OPTIONS = ("rank", "alpha", "lr", "epochs", "batch_size", "grad_accum", "max_len", "seed",
                   "max_tasks", "dev_tasks", "checkpoint_every", "pass_tokens", "precision")
 HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass (0: none); lower it to fit "
-                       "less memory (the README gives measured peaks)"}
+                       "less memory (docs/results.md gives measured peaks)"}
 
 
 def register(subparsers) -> None:

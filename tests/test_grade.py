@@ -266,7 +266,7 @@ def test_a_student_planner_plugin_is_graded_like_a_built_in(tasks, tmp_path):
         assert rec["success"]
 
 
-def test_the_readme_example_plugin_plans_like_embodied(tasks):
+def test_the_documented_example_plugin_plans_like_embodied(tasks):
     import mldt
     from llm import ScriptedBackend
     planner = grade.load_planner(f"{FIXTURES / 'example_planner.py'}:MyPlanner")

@@ -1,5 +1,5 @@
-"""`mldt grade` and `mldt export` on the shipped test sets, and the README's assignment walk-through:
-export the prompts, answer them outside the kit, submit the answers, grade, read the feedback."""
+"""`mldt grade` and `mldt export` on the shipped test sets, and docs/grading.md's assignment
+walk-through: export the prompts, answer them outside the kit, submit the answers, grade, read the feedback."""
 from __future__ import annotations
 
 import argparse
@@ -153,9 +153,9 @@ def test_assignment_walk_through(tasks, tmp_path, capsys, method):
     assert not first["success"] and first["dropped_sample"] == ["I am not sure what to do next."]
 
 
-def test_mldt_assignment_follows_the_readme_recipe(tasks, tmp_path, capsys):
-    """The README's step 2 for mldt, as written there: the task-level answers give the subtasks,
-    each subtask's action-level prompt is asked with `action_stop`; the answers are submitted."""
+def test_mldt_assignment_follows_the_documented_recipe(tasks, tmp_path, capsys):
+    """Step 2 of docs/grading.md's assignment for mldt, as written there: the task-level answers give
+    the subtasks, each subtask's action-level prompt is asked with `action_stop`; the answers are submitted."""
     import prompts
     exported = tmp_path / "tasks.jsonl"
     assert mldt_cli(["export", "--dataset", "indistribution", "--method", "mldt", "--out", str(exported)]) == 0

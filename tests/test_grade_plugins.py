@@ -45,7 +45,7 @@ def test_loading_runs_the_students_code(tmp_path):
     marker = tmp_path / "ran"
     path = source(tmp_path, PLANNER + f"\nopen({str(marker)!r}, 'w').close()\n")
     load_planner(f"{path}:Planner")
-    assert marker.exists()        # the README's warning is not hypothetical
+    assert marker.exists()        # docs/grading.md's warning is not hypothetical
 
 
 def test_students_helper_modules_next_to_the_file_import(tmp_path):
