@@ -36,6 +36,10 @@ FULL_GOAL_TRAILING_COMMA = True
 LOCATION_ORDER = "predicate"
 LOCATION_ORDERS = ("predicate", "grouped")
 
+# The parsers run their patterns only on model lines of at most this many characters, so that their
+# time stays linear in the text (a subtask line is some 60): the kit's rule, not the paper code's.
+MAX_LINE_CHARS = 500
+
 # Truncation markers: everything from the first one on is a hallucinated further example.
 GOAL_MARKER = "# key object location:"
 ACTION_MARKER = "# task:"
@@ -170,7 +174,7 @@ def _ids_of_class(scene, token: str) -> tuple[int, ...]:
 
 
 def strip_ids(text: str) -> str:
-    return re.sub(r"\(id:\d+\)", "", text)
+    return _ID.sub("", text)
 
 
 def match_goal(text: str) -> str:
@@ -178,12 +182,16 @@ def match_goal(text: str) -> str:
     return strip_ids(text)
 
 
+_TASK_OBJECT = re.compile(r"(grab|put) (.+) (in|on)")
+
+
 def match_task(subtask: str) -> str:
     """The query for action-level demos: the grabbed/put object replaced by `something` (every
-    occurrence of its text, as the code's str.replace does), then ids removed."""
-    found = re.findall(r"(grab|put) (.+) (in|on)", subtask)
+    occurrence of its text, as the code's str.replace does), then ids removed. A subtask longer
+    than MAX_LINE_CHARS is not masked (the pattern is quadratic in its length)."""
+    found = _TASK_OBJECT.search(subtask) if len(subtask) <= MAX_LINE_CHARS else None
     if found:
-        subtask = subtask.replace(found[0][1], "something")
+        subtask = subtask.replace(found.group(2), "something")
     return strip_ids(subtask)
 
 
@@ -205,13 +213,15 @@ _SUBTASK_SWITCH = re.compile(r"switch on (.+)")
 def parse_subtasks(text: str) -> tuple[list[str], list[str]]:
     """The task-level filter: a stripped, non-empty line not starting with `#`, whose first word is
     grab/put/switch and which contains `(grab|put) X (in|on) Y` or `switch on X`, is kept verbatim.
-    Returns (subtasks, dropped non-empty lines). Apply `truncate` first, as the planners do."""
+    Returns (subtasks, dropped non-empty lines). Apply `truncate` first, as the planners do.
+    A line longer than MAX_LINE_CHARS is dropped unmatched (the patterns are quadratic in its length)."""
     subtasks, dropped = [], []
     for line in text.split("\n"):
         line = line.strip()
         if not line:
             continue
-        if (not line.startswith("#") and line.split(" ")[0] in ("grab", "put", "switch")
+        if (len(line) <= MAX_LINE_CHARS and not line.startswith("#")
+                and line.split(" ")[0] in ("grab", "put", "switch")
                 and (_SUBTASK_PUT.search(line) or _SUBTASK_SWITCH.search(line))):
             subtasks.append(line)
         else:

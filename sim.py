@@ -9,7 +9,8 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   `to_graph()` gives the JSON back. Duplicate edges are merged, as VirtualHome's edge set does.
 * `parse_line` reads one script line (`[walk] <kitchen> (50)`, `[putin] <plate> (333) <dishwasher>
   (152)`, ids also in the dataset form `(1.319)`, an optional leading `<char0>`) into a `Step`, or
-  returns a `ScriptError`; it never raises.
+  returns a `ScriptError`; it never raises and runs in linear time. Lines over 500 characters are
+  parse errors; ids are `\\d` digits as in VirtualHome's regex, so Arabic-Indic and fullwidth ones count.
 * `execute(scene, plan, goal, rules)` runs a plan under one of two rule sets (the per-action rules are
   in `rules.py`, whose docstring lists every relaxation and bug fix):
   - `mldt` (default): what the paper's numbers mean, VirtualHome's rules with the relaxations the
@@ -57,7 +58,7 @@ import copy
 import itertools
 import re
 from dataclasses import dataclass, field
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from typing import NamedTuple, Union
 
 import rules
@@ -334,27 +335,52 @@ class ScriptError:
 
 
 _ACTION_RE = re.compile(r"^\[(\w+)\]")
-_PARAM_RE = re.compile(r"<(.+?)>\s*\((.+?)\)")
+_NAME_END_RE = re.compile(r">\s*\(")    # where VirtualHome's `<(.+?)>\s*\((.+?)\)` ends a name
 _ID_RE = re.compile(r"(?:\d+\.)?(\d+)")
 _AGENT_RE = re.compile(r"^<char\d*>\s*", re.IGNORECASE)
 _PARSE_CACHE: dict[str, Union[Step, ScriptError]] = {}
 
 
+MAX_LINE_CHARS = 500        # a script line longer than this is a parse error (= submission.Limits.step_chars)
+
+
 def parse_line(line: str) -> Union[Step, ScriptError]:
-    """Parse one script line (VirtualHome's grammar, ref 3.1). Never raises."""
+    """Parse one script line (VirtualHome's grammar, ref 3.1). Never raises, and takes time linear in
+    the line's length. Ids are read with `\\d` as VirtualHome's regex does, so Arabic-Indic and
+    fullwidth digits count as digits (`(٥٠)` is id 50). A line of more than MAX_LINE_CHARS characters
+    (stripped) or with a line break inside is a parse error."""
     if not isinstance(line, str):
         return ScriptError("parse", "Cannot parse action", repr(line))
     cached = _PARSE_CACHE.get(line)
     if cached is not None:
         return cached
     result = _parse(line)
-    if len(_PARSE_CACHE) < 100_000:
+    if len(_PARSE_CACHE) < 100_000 and len(line) <= MAX_LINE_CHARS:
         _PARSE_CACHE[line] = result
     return result
 
 
+def _params(text: str, pos: int) -> Iterator[tuple[str, str]]:
+    r"""(name, id) texts as `re.finditer(r"<(.+?)>\s*\((.+?)\)", text, pos)` gives them, in linear time
+    (that pattern alone is cubic). In a text without a line break, once no `>\s*(` or no `)` follows,
+    no later `<` can start a match either, so the scan stops there."""
+    while (start := text.find("<", pos)) >= 0:
+        name_end = _NAME_END_RE.search(text, start + 2)
+        if name_end is None:
+            return
+        close = text.find(")", name_end.end() + 1)
+        if close < 0:
+            return
+        yield text[start + 1:name_end.start()], text[name_end.end():close]
+        pos = close + 1
+
+
 def _parse(line: str) -> Union[Step, ScriptError]:
-    text = _AGENT_RE.sub("", line.strip())
+    text = line.strip()
+    if len(text) > MAX_LINE_CHARS or "\n" in text:
+        return ScriptError("parse", f"Cannot parse action (a script line is one line of at most "
+                                    f"{MAX_LINE_CHARS} characters)", line)
+    text = _AGENT_RE.sub("", text)
     match = _ACTION_RE.match(text)
     if not match:
         return ScriptError("parse", "Cannot parse action", line)
@@ -362,11 +388,11 @@ def _parse(line: str) -> Union[Step, ScriptError]:
     if action not in ARITY:
         return ScriptError("unknown_action", f'Unknown action "{action.upper()}"', line)
     args = []
-    for param in _PARAM_RE.finditer(text, match.end()):
-        id_match = _ID_RE.fullmatch(param.group(2).strip())
+    for name, ident in _params(text, match.end()):
+        id_match = _ID_RE.fullmatch(ident.strip())
         if not id_match:
-            return ScriptError("parse", f'Cannot parse instance id "{param.group(2)}"', line)
-        args.append((param.group(1).strip().lower().replace(" ", "_"), int(id_match.group(1))))
+            return ScriptError("parse", f'Cannot parse instance id "{ident}"', line)
+        args.append((name.strip().lower().replace(" ", "_"), int(id_match.group(1))))
     if len(args) != ARITY[action]:
         return ScriptError("parse", f'Wrong number of parameters for "{action.upper()}". '
                                     f"Got {len(args)}, expected {ARITY[action]}", line)
