@@ -136,12 +136,21 @@ def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
         if len(plan) > limits.plan_steps:
             return _unrun(task, "invalid", f"the output parses to {len(plan)} steps (the limit is "
                           f"{limits.plan_steps})", entry.line, kind)
+        longest = max(plan, key=len, default="")
+        if len(longest) > limits.step_chars:
+            return _unrun(task, "invalid", f"the output parses to a step of {len(longest)} characters "
+                          f"(the limit is {limits.step_chars})", entry.line, kind)
     ex = sim.execute(task.scene, plan, task.goal, rules=rules)
     return _record(task, "graded", entry.line, kind, plan, dropped, cut=cut, executable=bool(ex.executable),
                    success=bool(ex.success), steps_run=ex.steps_run, failed_step=ex.failed_step,
                    error_type=ex.error_type, message=ex.message, gcr=float(ex.gcr),
                    unmet=sorted(ex.unmet),
                    goal_status={k: [int(m), int(r)] for k, (m, r) in sorted(ex.goal_status.items())})
+
+
+# Closest-id suggestions for the first this many unknown ids of a file only: each costs a scan of
+# every known id (a file of 10,000 near misses took 43 s before this cap).
+SUGGESTED_IDS = 20
 
 
 def _did_you_mean(task_id: str, known: set[str]) -> str:
@@ -155,9 +164,11 @@ def _match(submission: Submission, tasks: Sequence) -> tuple[dict[str, Entry], l
     known = {t.task_id for t in tasks}
     chosen: dict[str, Entry] = {}
     problems = list(submission.problems)
+    unknown = 0
     for entry in submission.entries:
         if entry.task_id not in known:
-            hint = _did_you_mean(entry.task_id, known)
+            unknown += 1
+            hint = _did_you_mean(entry.task_id, known) if unknown <= SUGGESTED_IDS else ""
             problems.append(Problem(entry.line, "unknown_task", f"task id {entry.task_id[:80]!r} is not "
                                     f"in the dataset graded{hint}; ignored"))
         elif entry.task_id in chosen:
@@ -234,15 +245,15 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
 
 # ----------------------------------------------------------------------------- rendering
 
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u200b-\u200f\u202a-\u202e\u2066-\u2069\ufeff]")
+_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u061c\u200b-\u200f\u2028-\u202e\u2066-\u2069\ufeff]")
 
 
-def _visible(text: Any, limit: int = 300) -> str:
+def _visible(text: Any, limit: int | None = 300) -> str:
     """Untrusted text made inert for a terminal or a page: control and bidi characters shown as
-    escapes, line breaks as spaces, cut to `limit` characters."""
+    escapes, line breaks as spaces, cut to `limit` characters (None: not cut)."""
     text = str(text).replace("\r\n", " ").replace("\n", " ").replace("\t", " ")
     text = _CONTROL.sub(lambda m: f"\\u{ord(m.group()):04x}", text)
-    return text if len(text) <= limit else text[:limit - 1] + "…"
+    return text if limit is None or len(text) <= limit else text[:limit - 1] + "…"
 
 
 def md(text: Any, limit: int = 300) -> str:
@@ -414,6 +425,16 @@ def load_dataset(spec: str, split: str = "test") -> list:
     return tasks
 
 
+def _output_folder(out: str | os.PathLike) -> Path:
+    """`out`, refused when it is a symbolic link: a link inside a student's folder must not take the
+    reports (and a leaderboard) anywhere else."""
+    out = Path(out)
+    if out.is_symlink():
+        raise GradeError(f"the output folder {out.name!r} is a symbolic link; reports are never written "
+                         f"through a link: remove it, or give --out a real folder")
+    return out
+
+
 def grade_file(path: str | os.PathLike, tasks: Sequence, method: str | None = None, rules: str = "mldt",
                dataset: str = "", limits: Limits = LIMITS) -> dict:
     return grade(read_submission(path, limits), tasks, method, rules, dataset, limits)
@@ -423,13 +444,18 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
                  rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS) -> tuple[list[dict], list[str]]:
     """Grade every `*.jsonl` file in `folder` (not its subfolders), write each report and the
     leaderboard into `out`; the leaderboard rows, and why each file that could not be read (and
-    is not on the leaderboard) was left out."""
-    folder, out = Path(folder), Path(out)
-    candidates = sorted(p for p in folder.iterdir() if p.suffix == ".jsonl")
-    for link in (p for p in candidates if p.is_symlink()):
-        print(f"note: skipping {link.name!r}: a symbolic link (copy the file itself to grade it)",
-              file=sys.stderr)
-    files = [p for p in candidates if p.is_file() and not p.is_symlink()]
+    is not on the leaderboard) was left out. Other `*.jsonl` entries (links, pipes, folders, a file
+    named just `.jsonl`) are skipped with a note; `out` must not be a symbolic link."""
+    folder, out = Path(folder), _output_folder(out)
+    files = []
+    for path in sorted(p for p in folder.iterdir() if p.name.endswith(".jsonl")):
+        skip = ("a symbolic link (copy the file itself to grade it)" if path.is_symlink() else
+                "not a regular file" if not path.is_file() else
+                "no name before .jsonl (rename it NAME.jsonl)" if path.name == ".jsonl" else None)
+        if skip:
+            print(f"note: skipping {path.name!r}: {skip}", file=sys.stderr)
+        else:
+            files.append(path)
     if not files:
         raise GradeError(f"no *.jsonl submissions in folder {folder.name!r}")
     reports, unreadable = [], []
@@ -438,6 +464,12 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
             report = grade_file(path, tasks, method, rules, dataset, limits)
         except SubmissionError as err:          # one unreadable file must not stop the class's grading
             unreadable.append(str(err))
+            continue
+        except GradeError:
+            raise
+        except Exception as err:                # nor one that trips a bug of the kit's
+            unreadable.append(f"grading {path.name!r} failed: {type(err).__name__}: {_visible(err, 200)} "
+                              f"(a bug in the kit: please report it with the file)")
             continue
         write_atomic(out / f"{path.stem}.grade.json", render_json(report))
         write_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
@@ -591,9 +623,9 @@ def _cmd_grade(args) -> int:
         report = grade_file(target, tasks, args.method, args.rules, args.dataset)
         text_json, text_md = render_json(report), render_markdown(report)
         if args.out:
-            stem = Path(report["submission"]).stem
-            write_atomic(Path(args.out) / f"{stem}.grade.json", text_json)
-            write_atomic(Path(args.out) / f"{stem}.grade.md", text_md)
+            out, stem = _output_folder(args.out), Path(report["submission"]).stem
+            write_atomic(out / f"{stem}.grade.json", text_json)
+            write_atomic(out / f"{stem}.grade.md", text_md)
     except (GradeError, SubmissionError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -222,7 +222,10 @@ def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 # ----------------------------------------------------------------------------- table output
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    cell = lambda s: str(s).replace("|", "\\|")
+    """A Markdown table; line breaks, control and bidirectional characters in a cell (a plugin
+    planner's name, say) shown as grade.md shows them, so that no cell breaks or reorders a row."""
+    import grade
+    cell = lambda s: grade._visible(s, None).replace("|", "\\|")
     lines = ["| " + " | ".join(map(cell, header)) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(map(cell, row)) + " |" for row in rows]
     return "\n".join(lines) + "\n"
