@@ -7,7 +7,7 @@ backtracking pattern run on a bounded window costs at most a constant, so the pa
 (1) no pattern but the few whose one attempt is linear by their form (LINEAR_BY_FORM) is ever handed
 more than MAX_WINDOW characters, and (2) doubling the input at most doubles the number of calls and
 the characters handed to the LINEAR_BY_FORM patterns. The spy fails at once on an over-long window,
-before the pattern runs (on the old code the cubic pattern would not return for minutes)."""
+before the pattern runs (on the old code the cubic one takes seconds on these inputs)."""
 from __future__ import annotations
 
 import contextlib
@@ -195,8 +195,8 @@ def virtualhome_parse(line: str):
     return sim.Step(action, tuple(args))
 
 
-SCRIPT_TOKENS = ["<", ">", "(", ")", " ", "\t", "\u3000", "[walk]", "[putin]", "[grab]", "[open]", "[fly]",
-                 "<char0>", "kitchen", "a b", "1", "50", "1.319", ".", "\u0665", "x"]
+SCRIPT_TOKENS = ["<", ">", "(", ")", " ", "\t", "\r", "\u2028", "\u3000", "[walk]", "[putin]", "[grab]",
+                 "[open]", "[fly]", "<char0>", "kitchen", "a b", "1", "50", "1.319", ".", "\u0665", "x"]
 
 
 @settings(max_examples=1500, deadline=None, derandomize=True, database=None)
