@@ -28,6 +28,7 @@ import functools
 import hashlib
 import inspect
 import json
+import math
 import os
 import struct
 import sys
@@ -465,8 +466,49 @@ def _member(kind: bytes, key: bytes, payload: bytes) -> bytes:
     return head + body + struct.pack("<II", zlib.crc32(payload), len(payload) & 0xFFFFFFFF)
 
 
+_KINDS = {b"c": "completion", b"i": "identity"}
+_COMPLETION_FIELDS = {"text": str, "tokens_in": int, "tokens_out": int, "seconds": (int, float),
+                      "finish_reason": str}
+
+
+def _member_end(data: bytes) -> int | None:
+    """The length of the gzip member that `data` starts with (its header read from the MT subfield's
+    fixed size), or None where its deflate stream does not end inside `data`; zlib.error if that
+    stream is not deflate data."""
+    inflater = zlib.decompressobj(-15)
+    inflater.decompress(data[_HEAD.size:])
+    return len(data) - len(inflater.unused_data) + 8 if inflater.eof else None
+
+
+def _record_problem(record, kind: bytes, key: bytes) -> str | None:
+    """What is wrong with a decoded record given its header's type and key, or None."""
+    if not isinstance(record, dict) or record.get("type") != _KINDS[kind]:
+        return f"is not a {_KINDS[kind]} record, as its header says"
+    if kind == b"i":
+        identity = record.get("identity")
+        if not isinstance(identity, dict) or hashlib.sha256(canonical_json(identity)).digest() != key:
+            return "holds an identity that does not match its header's key"
+        return None
+    if record.get("key") != key.hex():
+        return "has another key than its header"
+    error = record.get("error")
+    if error is not None:
+        fine = isinstance(error, dict) and isinstance(error.get("message"), str) and \
+            all(isinstance(error.get(k), int) for k in ("tokens", "n_ctx"))
+        return None if fine else "holds a malformed error"
+    wrong = [name for name, kind_ in _COMPLETION_FIELDS.items()
+             if not isinstance(record.get(name), kind_) or isinstance(record.get(name), bool)]
+    return f"has a missing or malformed {', '.join(wrong)}" if wrong else None
+
+
 class TranscriptStore:
-    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key."""
+    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key.
+
+    Only a last record cut short (a prefix of a whole record, as a killed write leaves it) is taken
+    for an interrupted write; anything else that does not read as records (a header, size, type,
+    checksum or key that is wrong) is corruption: a TranscriptError names the first bad byte, and
+    the store refuses to write, so the file is never shortened.
+    """
 
     def __init__(self, path: str | os.PathLike, fsync: bool = False):
         self.path, self.fsync = Path(path), fsync
@@ -474,29 +516,45 @@ class TranscriptStore:
         self._identity_at: dict[bytes, tuple[int, int]] = {}
         self._identities: dict[str, dict] = {}
         self._end = 0                                  # end of the last whole member
+        self._checked = 0                              # end of the members verify() has decoded
         self.torn_bytes = 0                            # size of a cut-off last record, if any
         self._warned = False
         self._scan()
+
+    def _corrupt(self, byte: int, what: str) -> TranscriptError:
+        return TranscriptError(f"{self.path}: byte {byte} is corrupt ({what}); nothing was changed: "
+                               "restore the file (a shipped store: `git checkout -- FILE`) or move it away")
 
     def _scan(self) -> None:
         if not self.path.exists():
             return
         with open(self.path, "rb") as handle:
             size = os.fstat(handle.fileno()).st_size
-            offset = self._end
+            offset, previous = self._end, None
             while offset < size:
                 handle.seek(offset)
                 raw = handle.read(_HEAD.size)
-                _, _, _, _, _, sub, sublen, length, kind, key = _HEAD.unpack(raw.ljust(_HEAD.size, b"\0"))
-                fixed = raw[:4] + raw[10:16]            # magic and flags, xlen, "MT", sublen
-                if fixed != _FIXED[:len(fixed)] or (len(raw) == _HEAD.size and length < _HEAD.size + 8):
-                    raise TranscriptError(f"{self.path}: byte {offset} does not start a transcript record "
-                                          "(not a kit transcript file, or corrupted)")
-                if len(raw) < _HEAD.size or offset + length > size:
+                bad = next((i for i, (a, b) in enumerate(zip(raw[:4] + raw[10:16], _FIXED)) if a != b), None)
+                if bad is not None:
+                    byte = offset + (bad if bad < 4 else bad + 6)
+                    raise self._misplaced(handle, previous, offset) or TranscriptError(
+                        f"{self.path}: byte {byte} does not start a transcript record (not a kit "
+                        "transcript file, or corrupted); nothing was changed")
+                if len(raw) < _HEAD.size:              # a header cut short
+                    break
+                length, kind = _HEAD.unpack(raw)[7:9]
+                if length < _HEAD.size + 8:
+                    raise self._corrupt(offset + 16, f"the record at byte {offset} gives its size as {length}")
+                if kind not in _KINDS:
+                    raise self._corrupt(offset + 20, f"the record at byte {offset} has type {kind!r}, "
+                                                     "neither b'c' nor b'i'")
+                if offset + length > size:             # cut short, unless its size field is wrong
+                    handle.seek(offset)
+                    self._check_cut(handle.read(), offset, length)
                     break
                 table = self._index if kind == b"c" else self._identity_at
-                table.setdefault(key, (offset, length))
-                offset += length
+                table.setdefault(raw[21:], (offset, length))
+                offset, previous = offset + length, offset
             self._end = offset
             self.torn_bytes = size - offset
         if self.torn_bytes and not self._warned:
@@ -504,15 +562,68 @@ class TranscriptStore:
             warnings.warn(f"{self.path}: ignoring a cut-off last record ({self.torn_bytes} bytes at byte "
                           f"{self._end}), left by an interrupted run; the next write removes it", stacklevel=3)
 
+    def _check_cut(self, tail: bytes, offset: int, length: int) -> None:
+        """Raise unless `tail`, the file from `offset` on, is the start of a record `length` bytes long."""
+        try:
+            end = _member_end(tail)
+        except zlib.error as err:
+            raise self._corrupt(offset + _HEAD.size, f"the record at byte {offset} runs past the end of the "
+                                                     f"file but does not decompress: {err}") from None
+        if end is not None and end != length:
+            byte = offset + 16 + next(i for i in range(4) if (end ^ length) >> (8 * i) & 0xFF)
+            raise self._corrupt(byte, f"the record at byte {offset} gives its size as {length} bytes, "
+                                      f"which runs past the end of the file, but it is {end} bytes long")
+
+    def _misplaced(self, handle, previous: int | None, offset: int) -> TranscriptError | None:
+        """The error to give where no record starts at `offset` because the size field of the record
+        at `previous` is wrong, else None."""
+        if previous is None:
+            return None
+        handle.seek(previous)
+        data = handle.read(offset - previous + (1 << 20))
+        try:
+            end = _member_end(data)
+        except zlib.error:
+            end = None
+        if end is None or previous + end == offset:
+            return None
+        byte = previous + 16 + next(i for i in range(4) if (end ^ (offset - previous)) >> (8 * i) & 0xFF)
+        return self._corrupt(byte, f"the record at byte {previous} gives its size as {offset - previous} "
+                                   f"bytes but it is {end} bytes long")
+
+    def verify(self) -> None:
+        """Decode every record not checked yet (checksum, type, key, fields); a TranscriptError names
+        the first bad one. Writes call it first, so that nothing is added to a corrupt file."""
+        if self._checked >= self._end:
+            return
+        with open(self.path, "rb") as handle:
+            handle.seek(self._checked)
+            data = handle.read(self._end - self._checked)
+        at = 0
+        while at < len(data):
+            length = _HEAD.unpack_from(data, at)[7]
+            self._decode(data[at:at + length], self._checked + at)
+            at += length
+        self._checked = self._end
+
+    def _decode(self, raw: bytes, offset: int) -> dict:
+        """The record in member `raw` (at byte `offset`), checked against its header."""
+        kind, key = raw[20:21], raw[21:_HEAD.size]
+        try:
+            record = json.loads(zlib.decompress(raw, 31).decode("utf-8"))
+        except (zlib.error, ValueError) as err:
+            raise self._corrupt(offset, f"the record there does not decompress: {err}") from None
+        problem = _record_problem(record, kind, key)
+        if problem:
+            raise self._corrupt(offset, f"the record there {problem}")
+        return record
+
     def _read(self, where: tuple[int, int]) -> dict:
         offset, length = where
         with open(self.path, "rb") as handle:
             handle.seek(offset)
             raw = handle.read(length)
-        try:
-            return json.loads(zlib.decompress(raw, 31).decode("utf-8"))
-        except (zlib.error, ValueError) as err:
-            raise TranscriptError(f"{self.path}: the record at byte {offset} is corrupt ({err})") from None
+        return self._decode(raw, offset)
 
     def __len__(self) -> int:
         return len(self._index)
@@ -548,6 +659,7 @@ class TranscriptStore:
             table = self._index if kind == b"c" else self._identity_at
             if key in table:
                 return
+            self.verify()                              # never add to (or cut) a corrupt file
             if self.torn_bytes:
                 os.ftruncate(fd, self._end)
                 self.torn_bytes = 0
@@ -558,6 +670,7 @@ class TranscriptStore:
                 os.fsync(fd)
             table[key] = (self._end, len(member))
             self._end += len(member)
+            self._checked = self._end
         finally:
             os.close(fd)                               # closing releases the lock
 
@@ -691,11 +804,49 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'llm' has no attribute {name!r}")
 
 
+MAX_N_CTX = 131072            # the largest context of the models llama.cpp runs on a CPU box; more only fails to allocate
+_INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
+# Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
+# (llm_http.py) settings share these names; null passes where the backend's own default is null.
+SETTINGS = {
+    "n_ctx": (_INT, 16, MAX_N_CTX), "n_batch": (_INT, 1, MAX_N_CTX), "threads": (_INT, 1, 1024),
+    "threads_batch": (_INT, 1, 1024), "temperature": (_NUMBER, 0, 100), "top_k": (_INT, 0, None),
+    "top_p": (_NUMBER, 0, 1), "min_p": (_NUMBER, 0, 1), "repeat_penalty": (_NUMBER, 0.01, 100),
+    "penalty_last_n": (_INT, -1, None), "seed": (_INT, 0, 2**32 - 1), "adapter_scale": (_NUMBER, -100, 100),
+    "timeout": (_NUMBER, 0.001, None), "retries": (_INT, 0, 100), "backoff": (_NUMBER, 0, None),
+    "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
+    "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
+    "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
+}
+
+
+def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
+    """An LLMError naming the setting and what it takes, unless `value` fits SETTINGS[name]."""
+    if name not in SETTINGS or (value is None and null_ok):
+        return
+    kind, low, high = SETTINGS[name]
+    if kind == _TEXT:
+        fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
+        allowed = "a non-empty string"
+    else:
+        fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
+            and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \
+            and not (name == "penalty_last_n" and value == 0)
+        allowed = f"{kind} " + (f"from {low} to {high}" if high is not None else f"of at least {low}") \
+            + (" other than 0" if name == "penalty_last_n" else "")
+    if not fits:
+        raise LLMError(f"setting {name}={json.dumps(value, default=str)} is not allowed: {name} takes {allowed}"
+                       + (" (or null for the default)" if null_ok else ""))
+
+
 def _construct(cls, *args, **settings):
-    accepted = [name for name in inspect.signature(cls).parameters][len(args):]
+    parameters = inspect.signature(cls).parameters
+    accepted = list(parameters)[len(args):]
     unknown = sorted(set(settings) - set(accepted))
     if unknown:
         raise LLMError(f"{cls.__name__} does not take {', '.join(unknown)}; it takes {', '.join(accepted)}")
+    for name, value in settings.items():
+        check_setting(name, value, null_ok=parameters[name].default is None)
     return cls(*args, **settings)
 
 
@@ -706,6 +857,8 @@ def open_backend(spec: str, **settings) -> Backend:
     calls the file lacks (other settings then go to that live backend), and without `live` the
     settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`).
     """
+    for name in ("record", "live"):
+        check_setting(name, settings.get(name), null_ok=True)
     record = settings.pop("record", None)
     if spec.startswith("replay:"):
         store = TranscriptStore(spec[len("replay:"):])
@@ -713,6 +866,8 @@ def open_backend(spec: str, **settings) -> Backend:
         if live:
             backend = ReplayBackend(store, fallback=RecordingBackend(open_backend(live, **settings), store))
         else:
+            for name, value in settings.items():
+                check_setting(name, value, null_ok=True)
             backend = ReplayBackend(store, match=settings)
     elif spec.startswith(("http://", "https://")):
         from llm_http import HTTPBackend
