@@ -160,17 +160,40 @@ def read_manifest(path: Path, remedy: str) -> dict:
         manifest = json.loads(path.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as err:
         raise RunError(f"{path} is not valid JSON ({err}); {remedy}") from None
+    except OSError as err:
+        raise RunError(f"{path} cannot be read ({err.strerror or err}); {remedy}") from None
     sections = manifest if isinstance(manifest, dict) else {}
     wrong = [key for key in ("settings", "planner", "backend") if not isinstance(sections.get(key), dict)]
-    if not wrong and "name" not in manifest["planner"]:
-        wrong = ["planner.name"]
+    if not wrong:
+        wrong = [f"{part}.{key}" for part, fields in MANIFEST_FIELDS.items() for key, fits in fields.items()
+                 if (key in manifest[part] or key == "name") and not fits(manifest[part].get(key))]
     if wrong:
         raise RunError(f"{path} is not a run manifest (missing or malformed: {', '.join(wrong)}); {remedy}")
     return manifest
 
 
+def _count(low: int) -> Callable[[Any], bool]:
+    return lambda value: isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def _text_or_none(value: Any) -> bool:
+    return value is None or isinstance(value, str)
+
+
+# The manifest fields the kit reads, each checked where present (planner.name always): what they may hold.
+MANIFEST_FIELDS = {
+    "settings": {"limit": lambda v: v is None or _count(1)(v), "demos": _count(0), "tasks": _count(0),
+                 "dataset": lambda v: isinstance(v, str), "method": lambda v: isinstance(v, str),
+                 "rules": lambda v: isinstance(v, str), "grammar": lambda v: isinstance(v, bool),
+                 "model": _text_or_none, "adapter": _text_or_none},
+    "planner": {"name": lambda v: isinstance(v, str) and v != ""},
+    "backend": {key: _text_or_none for key in ("kind", "model", "model_sha256", "adapter", "adapter_sha256")},
+}
+
+
 def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
-    """Create the run directory with `manifest`, or check an existing one agrees with it."""
+    """Create the run directory with `manifest`, or check an existing one agrees with it. Call it
+    holding `exclusive(run_dir)`, so that no other process writes or reads the manifest meanwhile."""
     run_dir = Path(run_dir)
     path = run_dir / MANIFEST
     if path.exists():
@@ -200,19 +223,28 @@ def read_records(path: str | os.PathLike, repair: bool = False) -> list[dict]:
     path = Path(path)
     if not path.exists():
         return []
-    data = path.read_bytes()
+    try:
+        data = path.read_bytes()
+    except OSError as err:
+        raise RunError(f"{path} cannot be read ({err.strerror or err}); it must be the run's file of "
+                       f"records: move it away and run again") from None
     lines = data.split(b"\n")
     complete, tail = lines[:-1], lines[-1]
     records, good_bytes = [], 0
     for number, line in enumerate(complete, 1):
         try:
-            records.append(json.loads(line))
+            record = json.loads(line)
         except (json.JSONDecodeError, UnicodeDecodeError):
             if number == len(complete) and not tail:
                 tail = line          # the last line is the torn one
                 break
             raise RunError(f"{path} line {number} is not a JSON record; the file was edited or "
                            f"damaged: fix or remove that line, then resume") from None
+        problem = record_problem(record)
+        if problem:
+            raise RunError(f"{path} line {number} is not a task record ({problem}); the file was edited "
+                           f"or damaged: fix or remove that line, then resume")
+        records.append(record)
         good_bytes += len(line) + 1
     if tail.strip():
         print(f"note: {path} ended with a torn line ({len(tail)} bytes, a write cut short); "
@@ -220,6 +252,22 @@ def read_records(path: str | os.PathLike, repair: bool = False) -> list[dict]:
         if repair:
             write_atomic(path, data[:good_bytes])
     return records
+
+
+# What metrics(), the report and a resume read from every record.
+RECORD_FIELDS = {"task_id": str, "success": bool, "executable": bool, "min_steps": int, "goal_status": dict}
+
+
+def record_problem(record: Any) -> str | None:
+    """What makes a decoded line unusable as a task record, or None."""
+    if not isinstance(record, dict):
+        return f"a JSON {type(record).__name__}, not an object"
+    wrong = [f for f, kind in RECORD_FIELDS.items() if not isinstance(record.get(f), kind)
+             or (kind is int and isinstance(record.get(f), bool))]
+    if not wrong and not all(isinstance(v, list) and len(v) == 2 and all(_count(0)(n) for n in v)
+                             for v in record["goal_status"].values()):
+        wrong = ["goal_status"]
+    return f"missing or malformed: {', '.join(wrong)}" if wrong else None
 
 
 def append_record(path: Path, record: dict) -> None:
@@ -322,8 +370,12 @@ def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings:
     consecutive prompts share a prefix in the model's KV cache); records are keyed by task id, so
     the order never changes a number."""
     run_dir = Path(run_dir)
-    manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
-    with exclusive(run_dir):
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise RunError(f"cannot make the run directory {run_dir} ({err.strerror or err}); choose another --run") from None
+    with exclusive(run_dir):         # first: a refused or concurrent run must not touch the manifest
+        manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
         return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label)
 
 
@@ -354,11 +406,7 @@ class exclusive:
 def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest: dict, order, progress,
                 label) -> list[dict]:
     records_path = run_dir / RECORDS
-    done = {}
-    for record in read_records(records_path, repair=True):
-        if record["task_id"] in done:
-            raise RunError(f"{records_path} has task {record['task_id']} twice; remove one line, then resume")
-        done[record["task_id"]] = record
+    done = {record["task_id"]: record for record in run_records(run_dir, manifest, repair=True)}
     by_id = {t.task_id: t for t in tasks}
     for task_id, record in done.items():
         if task_id in by_id and record.get("task_sha256") != task_sha256(by_id[task_id]):
@@ -385,7 +433,25 @@ def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
     if not path.exists():
         raise RunError(f"{run_dir} has no {MANIFEST}: not a run directory")
     manifest = read_manifest(path, "the run directory was edited or damaged: rerun it, or leave it out (--runs)")
-    return manifest, read_records(run_dir / RECORDS)
+    return manifest, run_records(run_dir, manifest)
+
+
+def run_records(run_dir: Path, manifest: dict, repair: bool = False) -> list[dict]:
+    """The records of a run directory, checked against its manifest as `mldt eval` and `mldt report`
+    both need them: each task once, each of the run's dataset and method."""
+    path = Path(run_dir) / RECORDS
+    records, seen = read_records(path, repair), set()
+    expected = {"dataset": manifest["settings"].get("dataset"), "method": manifest["planner"]["name"]}
+    for number, record in enumerate(records, 1):
+        if record["task_id"] in seen:
+            raise RunError(f"{path} has task {record['task_id']} twice; remove one line, then resume")
+        seen.add(record["task_id"])
+        for field, value in expected.items():
+            if value is not None and record.get(field) != value:
+                raise RunError(f"{path} line {number} (task {record['task_id']}) is a record of {field} "
+                               f"{record.get(field)!r}, but the run's manifest says {value!r}: the run directory "
+                               f"mixes two runs; move it away and run it again")
+    return records
 
 
 def find_runs(root: str | os.PathLike = RUNS_DIR) -> list[Path]:
@@ -653,6 +719,7 @@ def register(subparsers) -> None:
 
 def cmd_eval(args) -> int:
     import llm
+    from datagen import DataError
     from grammar import GrammarError
     if args.demos < 0 or (args.limit is not None and args.limit < 1):
         print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
@@ -686,7 +753,7 @@ def cmd_eval(args) -> int:
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
         if len(datasets) > 1:
             print(summary_line(f"pooled/{args.method}", everything))
-    except (RunError, llm.LLMError, GrammarError, OSError) as err:   # a missing model, a corrupt transcript...
+    except (RunError, llm.LLMError, GrammarError, DataError, OSError) as err:   # a missing model, a corrupt transcript...
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

@@ -412,6 +412,7 @@ def _shown(path: Path) -> Path:
 
 def cmd_report(args) -> int:
     import report
+    from datagen import DataError
     dirs = sorted({d for root in args.runs for d in ([root] if (root / evaluate.MANIFEST).exists()
                                                      else evaluate.find_runs(root))})
     if not dirs:
@@ -420,7 +421,7 @@ def cmd_report(args) -> int:
         return 2
     try:
         path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1())
-    except RunError as err:
+    except (RunError, DataError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     print(f"report: {path}")
@@ -430,6 +431,7 @@ def cmd_report(args) -> int:
 def cmd_reproduce(args) -> int:
     import llm
     import report
+    from datagen import DataError
     started = time.monotonic()
     try:
         if args.no_report and not args.live:
@@ -453,7 +455,7 @@ def cmd_reproduce(args) -> int:
             shutil.rmtree(REPRODUCE_DIR, ignore_errors=True)
             dirs = oracle_runs(REPRODUCE_DIR) + replay_shipped(REPRODUCE_DIR)
             check = spot_check(args.spot, calls_per_task=args.spot_calls) if args.spot > 0 else None
-    except (RunError, llm.LLMError) as err:
+    except (RunError, llm.LLMError, DataError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     path = report.build_report(dirs, args.out or report.REPORT_DIR, tasks_for_table1(), spot_check=check)
