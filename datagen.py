@@ -505,27 +505,82 @@ def compare_data(files: dict[str, bytes], root: Path = DATA_DIR) -> list[str]:
     return differ
 
 
+class DataError(ValueError):
+    """A task, scene or class file that cannot be used; the message names the file, line or task
+    and what is wrong. (A missing file is a FileNotFoundError.)"""
+
+
+_REGENERATE = "regenerate data/ with `make data` (or restore it with `git checkout -- data`)"
+
+
+def _read_json_file(path: Path):
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing: run `make data` (mldt data) to generate it")
+    try:
+        return json.loads(path.read_bytes().decode("utf-8"))
+    except OSError as err:
+        raise DataError(f"{path} cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: byte {err.start} is not UTF-8; {_REGENERATE}") from None
+    except ValueError as err:
+        raise DataError(f"{path} is not valid JSON ({err}); {_REGENERATE}") from None
+
+
 @lru_cache(maxsize=None)
 def _scene_layout(name: str, root: str) -> dict:
     path = Path(root) / "scenes" / f"{name}.json"
+    layout = _read_json_file(path)
+    if not isinstance(layout, dict) or not isinstance(layout.get("nodes"), list) \
+            or not isinstance(layout.get("edges"), list):
+        raise DataError(f"{path} is not a scene: it must be a JSON object with a 'nodes' list and an "
+                        f"'edges' list; {_REGENERATE}")
+    return {"nodes": layout["nodes"], "edges": layout["edges"]}
+
+
+def _task_file(path: Path) -> tuple[list[dict], bytes]:
+    """The records of a task file (one JSON object per line) and its bytes, or a DataError naming
+    the line at fault."""
     if not path.is_file():
         raise FileNotFoundError(f"{path} is missing: run `make data` (mldt data) to generate it")
-    layout = json.loads(path.read_text())
-    return {"nodes": layout["nodes"], "edges": layout["edges"]}
+    try:
+        data = path.read_bytes()
+        text = data.decode("utf-8")
+    except OSError as err:
+        raise DataError(f"{path} cannot be read ({err.strerror or err})") from None
+    except UnicodeDecodeError as err:
+        raise DataError(f"{path}: byte {err.start} is not UTF-8; {_REGENERATE}") from None
+    records = []
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        try:
+            record = json.loads(line)
+        except ValueError as err:
+            raise DataError(f"{path} line {number} is not a JSON task record ({err}); {_REGENERATE}") from None
+        if not isinstance(record, dict):
+            raise DataError(f"{path} line {number} is a JSON {type(record).__name__}, not a task record; "
+                            f"{_REGENERATE}")
+        records.append(record)
+    if not records:
+        raise DataError(f"{path} holds no tasks; {_REGENERATE}")
+    return records, data
 
 
 def read_records(name: str, root: Path = DATA_DIR) -> list[dict]:
     """The raw task records of data/tasks/<name>.jsonl."""
-    path = Path(root) / "tasks" / f"{name}.jsonl"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} is missing: run `make data` (mldt data) to generate it")
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return _task_file(Path(root) / "tasks" / f"{name}.jsonl")[0]
+
+
+# sha256s of task files (with the root whose scenes they use) whose scenes passed Scene's full
+# validation in this process: generated tasks are checked once, not at every load (the scenes and
+# classes are read once per process, see the lru_caches).
+_VALIDATED: set[str] = set()
 
 
 def load_tasks(dataset: str, split: str = "test", root: Path = DATA_DIR) -> list:
     """The tasks of one set as `sim.Task`s, ordered by task id. Datasets: DATASETS with split
     `test` (its 100 test tasks) or `pool` (the whole pool the test tasks were drawn from), and
-    `train` (split `train`)."""
+    `train` (split `train`). A task file, scene or class table that does not load is a DataError."""
     if dataset == "train":
         if split not in ("train", "test"):       # "test" is the default argument
             raise ValueError(f"the train set has only the split 'train', not {split!r}")
@@ -534,15 +589,64 @@ def load_tasks(dataset: str, split: str = "test", root: Path = DATA_DIR) -> list
         raise ValueError(f"unknown dataset {dataset!r}: choose one of {', '.join(DATASETS)}, train")
     elif split not in ("test", "pool"):
         raise ValueError(f"unknown split {split!r} for {dataset}: choose test or pool")
-    records = [r for r in read_records(dataset, root) if split != "test" or r["split"] == "test"]
-    return sorted((record_to_task(r, dataset, root) for r in records), key=lambda t: t.task_id)
+    path = Path(root) / "tasks" / f"{dataset}.jsonl"
+    records, data = _task_file(path)
+    records = [r for r in records if split != "test" or r.get("split") == "test"]
+    if not records:
+        raise DataError(f"{path} holds no {split} tasks; {_REGENERATE}")
+    checksum = hashlib.sha256(f"{Path(root).resolve()}\0{split}\0".encode() + data).hexdigest()
+    tasks = [record_to_task(r, dataset, root, validate=checksum not in _VALIDATED, where=path) for r in records]
+    _VALIDATED.add(checksum)
+    return sorted(tasks, key=lambda t: t.task_id)
 
 
-def record_to_task(record: dict, dataset: str | None = None, root: Path = DATA_DIR):
+def _record_problems(record: dict, generated: bool) -> list[str]:
+    """What is missing or malformed in a task record's fields (not its scene)."""
+    problems = []
+    if not isinstance(record.get("id"), str) or not record["id"]:
+        problems.append("'id' must be a non-empty string")
+    goal = record.get("goal")
+    if not isinstance(goal, dict) or not goal:
+        problems.append("'goal' must be a non-empty object of goal keys and counts")
+    else:
+        for key, count in goal.items():
+            try:
+                sim.parse_goal_key(key)
+            except sim.GoalError as err:
+                problems.append(str(err))
+            if not isinstance(count, int) or isinstance(count, bool) or count < 1:
+                problems.append(f"goal {key!r} must count at least 1, not {count!r}")
+    if not isinstance(record.get("min_steps"), int) or isinstance(record.get("min_steps"), bool) \
+            or record["min_steps"] < 0:
+        problems.append("'min_steps' must be an integer >= 0")
+    edges = record.get("edges")
+    if not isinstance(edges, list) or not all(isinstance(e, list) and len(e) == 3 for e in edges):
+        problems.append("'edges' must be a list of [from_id, relation, to_id]")
+    if generated:
+        objects = record.get("objects")
+        if not isinstance(record["layout"], str) or not isinstance(objects, list) or not all(
+                isinstance(o, list) and len(o) == 2 and isinstance(o[1], str) for o in objects):
+            problems.append("a generated task needs 'layout' (a scene name) and 'objects' ([id, class] pairs)")
+    elif not isinstance(record.get("nodes"), list):
+        problems.append("a task without 'layout' needs its whole graph's 'nodes' list")
+    return problems
+
+
+def record_to_task(record: dict, dataset: str | None = None, root: Path = DATA_DIR, validate: bool = True,
+                   where: Path | None = None):
     """One task record as a `sim.Task`. A generated record names its layout and lists its objects
-    as [id, class]; an imported one (no layout) carries its whole graph in `nodes`."""
-    if record.get("layout"):
+    as [id, class]; an imported one (no layout) carries its whole graph in `nodes`. The record, its
+    goal and (unless `validate` is False) its scene are checked: a DataError says what is wrong."""
+    generated = bool(record.get("layout"))
+    name = f"task {record.get('id')!r}" + (f" of {where}" if where else "")
+    problems = _record_problems(record, generated)
+    if problems:
+        raise DataError(f"{name}: " + "; ".join(problems[:5]))
+    if generated:
         layout, classes = _scene_layout(record["layout"], str(root)), _class_table(str(root))
+        unknown = sorted({cls for _, cls in record["objects"] if cls not in classes})
+        if unknown:
+            raise DataError(f"{name}: object class(es) {', '.join(unknown)} are not in classes.json")
         nodes = layout["nodes"] + [{"id": i, "class_name": cls, **classes[cls]}
                                    for i, cls in record["objects"]]
         edges = layout["edges"]
@@ -550,15 +654,32 @@ def record_to_task(record: dict, dataset: str | None = None, root: Path = DATA_D
         nodes, edges = record["nodes"], []
     graph = {"nodes": nodes, "edges": edges + [{"from_id": a, "relation_type": r, "to_id": b}
                                                for a, r, b in record["edges"]]}
+    try:
+        scene = sim.Scene.from_graph(graph, validate=validate)
+    except sim.SceneError as err:
+        raise DataError(f"{name}: its scene does not load: {'; '.join(err.problems[:5])}") from None
+    missing = sorted({n for key in record["goal"] for n in _goal_nodes(key) if not scene.has_node(n)})
+    if missing:
+        raise DataError(f"{name}: its goal names node(s) {', '.join(map(str, missing))}, which are not in its scene")
     meta = {k: record[k] for k in ("layout", "seed", "split", "source") if k in record}
-    return sim.Task(record["id"], dataset or record["dataset"],
-                    sim.Scene.from_graph(graph, validate=not record.get("layout")),
+    return sim.Task(record["id"], dataset or str(record.get("dataset", "")), scene,
                     dict(record["goal"]), record["min_steps"], meta)
+
+
+def _goal_nodes(key: str) -> tuple[int, ...]:
+    """The node ids a goal key names (its target, and the character where it names one)."""
+    parsed = sim.parse_goal_key(key)
+    return (parsed.target,) if parsed.src is None else (parsed.target, parsed.src)
 
 
 @lru_cache(maxsize=None)
 def _class_table(root: str) -> dict[str, dict]:
-    return json.loads((Path(root) / "classes.json").read_text())["classes"]
+    path = Path(root) / "classes.json"
+    table = _read_json_file(path)
+    classes = table.get("classes") if isinstance(table, dict) else None
+    if not isinstance(classes, dict) or not all(isinstance(v, dict) for v in classes.values()):
+        raise DataError(f"{path} is not a class table (an object with 'classes'); {_REGENERATE}")
+    return classes
 
 
 def class_table_json() -> bytes:
@@ -570,8 +691,7 @@ def class_table_json() -> bytes:
 
 def load_task_file(path: Path) -> list:
     """Every task of a task file in the kit's format (e.g. one written by `mldt import-lid`)."""
-    lines = Path(path).read_text().splitlines()
-    return [record_to_task(json.loads(line)) for line in lines if line.strip()]
+    return [record_to_task(record, where=Path(path)) for record in _task_file(Path(path))[0]]
 
 
 # ---------------------------------------------------------------------------------------------
