@@ -321,6 +321,9 @@ def run_task(task, planner, backend, rules: str = "mldt") -> dict:
                               "task_sha256": task_sha256(task), "rules": rules}
     try:
         result = planner.plan(task, meter)
+    except sim.OracleError as err:       # the oracle's own plan: valid task data always has one
+        raise RunError(f"task {task.task_id} ({task.dataset}): no plan reaches its goal ({err}); the task "
+                       f"data is faulty: regenerate or fix it") from None
     except PromptTooLong as err:
         execution = sim.execute(task.scene, [], task.goal, rules=rules)
         record.update(plan=[], outputs=[], dropped=[], calls=meter.calls if meter else 0,

@@ -933,8 +933,9 @@ def _cmd_transcripts(args) -> int:
         return 1
     try:
         store = TranscriptStore(args.file)
+        store.verify()                  # every record, so that a corrupt byte anywhere is named
         identities = store.identities()
-    except LLMError as err:
+    except (LLMError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
     print(f"{args.file}: {len(store)} completions, {len(identities)} backend(s)"
