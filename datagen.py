@@ -780,7 +780,11 @@ def _cmd_data(args) -> int:
 
 
 def _cmd_stats(args) -> int:
-    print(table1_markdown())
+    try:
+        print(table1_markdown())
+    except (DataError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
     return 0
 
 
