@@ -510,7 +510,7 @@ class DataError(ValueError):
     and what is wrong. (A missing file is a FileNotFoundError.)"""
 
 
-_REGENERATE = "regenerate data/ with `make data` (or restore it with `git checkout -- data`)"
+_REGENERATE = "restore or regenerate it (the kit's data/: `make data`, or `git checkout -- data`)"
 
 
 def _read_json_file(path: Path):

@@ -376,7 +376,8 @@ def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings:
     try:
         run_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
-        raise RunError(f"cannot make the run directory {run_dir} ({err.strerror or err}); choose another --run") from None
+        raise RunError(f"cannot make the run directory {run_dir} ({err.strerror or err}); "
+                       f"choose another --run") from None
     with exclusive(run_dir):         # first: a refused or concurrent run must not touch the manifest
         manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
         return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label)
@@ -756,7 +757,7 @@ def cmd_eval(args) -> int:
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
         if len(datasets) > 1:
             print(summary_line(f"pooled/{args.method}", everything))
-    except (RunError, llm.LLMError, GrammarError, DataError, OSError) as err:   # a missing model, a corrupt transcript...
+    except (RunError, llm.LLMError, GrammarError, DataError, OSError) as err:   # a missing model, corrupt data...
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

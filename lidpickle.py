@@ -6,9 +6,9 @@ list, tuple, set, frozenset), strings, bytes, numbers, booleans and None, and re
 global (a class, a function, numpy) before anything is called. It is the pure-Python unpickler
 (`pickle._Unpickler`, a few MB/s): its memo is a dict, so a forged memo index cannot make it
 allocate gigabytes as the C one does. What it built is then walked once, without recursion, and
-refused if it holds more than MAX_ITEMS references or nests deeper than MAX_DEPTH: a few KB of
-shared references (a "pickle bomb") would otherwise expand without bound when converted. Every
-converted task is checked as `mldt eval` loads a task (datagen.record_to_task).
+refused if it holds more than `max_items(file size)` references or nests deeper than MAX_DEPTH:
+a few KB of shared references (a "pickle bomb") would otherwise expand without bound when
+converted. Every converted task is checked as `mldt eval` loads a task (datagen.record_to_task).
 
 The structure read (mldt-protocol.md 7.2): a list of dicts with `task_id`, `task_name`, `env_id`,
 `init_rooms`, `init_graph` (`{'nodes': [...], 'edges': [...]}`, VirtualHome format) and

@@ -472,9 +472,9 @@ _COMPLETION_FIELDS = {"text": str, "tokens_in": int, "tokens_out": int, "seconds
 
 
 def _member_end(data: bytes) -> int | None:
-    """The length of the gzip member that `data` starts with (its header read from the MT subfield's
-    fixed size), or None where its deflate stream does not end inside `data`; zlib.error if that
-    stream is not deflate data."""
+    """The length of the record (gzip member) that `data` starts with, found by inflating what
+    follows its fixed-size header; None where that deflate stream does not end inside `data`,
+    zlib.error where it is not deflate data."""
     inflater = zlib.decompressobj(-15)
     inflater.decompress(data[_HEAD.size:])
     return len(data) - len(inflater.unused_data) + 8 if inflater.eof else None
@@ -542,7 +542,7 @@ class TranscriptStore:
                         "transcript file, or corrupted); nothing was changed")
                 if len(raw) < _HEAD.size:              # a header cut short
                     break
-                length, kind = _HEAD.unpack(raw)[7:9]
+                length, kind, key = _HEAD.unpack(raw)[7:]
                 if length < _HEAD.size + 8:
                     raise self._corrupt(offset + 16, f"the record at byte {offset} gives its size as {length}")
                 if kind not in _KINDS:
@@ -553,7 +553,7 @@ class TranscriptStore:
                     self._check_cut(handle.read(), offset, length)
                     break
                 table = self._index if kind == b"c" else self._identity_at
-                table.setdefault(raw[21:], (offset, length))
+                table.setdefault(key, (offset, length))
                 offset, previous = offset + length, offset
             self._end = offset
             self.torn_bytes = size - offset
@@ -804,7 +804,7 @@ def __getattr__(name: str):
     raise AttributeError(f"module 'llm' has no attribute {name!r}")
 
 
-MAX_N_CTX = 131072            # the largest context of the models llama.cpp runs on a CPU box; more only fails to allocate
+MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
 _INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
 # Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
 # (llm_http.py) settings share these names; null passes where the backend's own default is null.
