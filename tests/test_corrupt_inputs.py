@@ -276,6 +276,16 @@ def test_the_intact_copy_of_the_data_loads_and_grades(data_root, tmp_path, capsy
     assert "SR 100.00 %" in capsys.readouterr().out
 
 
+def test_a_task_the_oracle_cannot_plan_is_a_run_error_naming_it(tmp_path):
+    """A goal of a valid kind that no plan reaches (here: hold a milk, which the oracle does not plan)
+    is faulty task data: a RunError naming the task, not an OracleError traceback."""
+    task = TASKS[0]
+    faulty = task.__class__(task.task_id, task.dataset, task.scene, {"holds_milk_1": 1}, 4, {})
+    with pytest.raises(evaluate.RunError, match=f"task {task.task_id} .*no plan reaches its goal"):
+        run_oracle(tmp_path / "run", [faulty])
+    assert not (tmp_path / "run" / evaluate.RECORDS).exists()
+
+
 # ----------------------------------------------------------------------------- defect 7
 
 def test_a_refused_second_eval_leaves_the_manifest_as_it_was(tmp_path):
