@@ -110,7 +110,7 @@ def test_a_flipped_size_byte_is_named_and_nothing_is_cut(tmp_path, capsys):
     assert path.read_bytes() == before
 
 
-def test_a_record_that_does_not_decompress_refuses_every_write(tmp_path):
+def test_a_record_that_does_not_decompress_refuses_the_next_write(tmp_path):
     """A corrupt record before the last one is corruption: the store writes nothing to the file."""
     path = tmp_path / "t.jsonl.gz"
     recorder = llm.RecordingBackend(llm.ScriptedBackend(lambda p: "answer " + p), llm.TranscriptStore(path))
