@@ -125,3 +125,9 @@ def test_an_answer_without_a_loop_is_the_same_with_the_stop(backends):
     prompt = "grab milk(id:401) in fridge(id:140)\n"
     first, second = on.complete(prompt, 24), off.complete(prompt, 24)
     assert (first.text, first.tokens_out, first.finish_reason) == (second.text, second.tokens_out, second.finish_reason)
+
+
+def test_the_setting_takes_true_or_false_only():
+    llm.check_setting("loop_stop", False)
+    with pytest.raises(llm.LLMError, match="loop_stop takes true or false"):
+        llm.check_setting("loop_stop", 1)
