@@ -13,7 +13,7 @@ import select
 import sys
 
 # evaluate.py also registers `report` and `reproduce` (from reproduce.py).
-COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "corpus", "tune", "grade"]
+COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "shards", "corpus", "tune", "grade"]
 
 
 def build_parser() -> argparse.ArgumentParser:

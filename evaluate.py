@@ -653,15 +653,32 @@ def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: s
             "dataset_sha256": tasks_sha256(all_tasks)}
 
 
+def parse_shard(text: str) -> tuple[int, int]:
+    """(I, N) from "I/N", with 1 <= I <= N; a RunError saying what to write otherwise."""
+    part, _, count = str(text).partition("/")
+    if not (part.isascii() and count.isascii() and part.isdigit() and count.isdigit()) \
+            or not 1 <= int(part) <= int(count):
+        raise RunError(f"--shard {text!r}: write I/N with 1 <= I <= N, e.g. --shard 2/4")
+    return int(part), int(count)
+
+
+def shard_tasks(tasks: Sequence, shard: tuple[int, int]) -> list:
+    """The tasks of shard (I, N) (shards.py): every N-th task in task-id order, from the I-th."""
+    part, count = shard
+    return sorted(tasks, key=lambda task: task.task_id)[part - 1::count]
+
+
 def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos: int = 0,
                      grammar: bool = False, rules: str = "mldt", limit: int | None = None,
                      model: str | None = None, adapter: str | None = None, order: bool = True,
                      progress: bool = True, load: Callable[[str], Sequence] | None = None,
-                     planner=None, stop_when_decided: bool = False) -> list[dict]:
+                     planner=None, stop_when_decided: bool = False,
+                     shard: tuple[int, int] | None = None) -> list[dict]:
     """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
     the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`.
     `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
-    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens."""
+    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
+    `shard` (I, N): only that part of the tasks (`shard_tasks`; shards.py merges the parts)."""
     import mldt
     if load is None:
         import datagen
@@ -669,6 +686,9 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
     all_tasks = list(load(dataset))
     tasks = all_tasks[:limit]
     settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter)
+    if shard is not None:
+        tasks = shard_tasks(tasks, shard)
+        settings["shard"] = f"{shard[0]}/{shard[1]}"
     if planner is None:
         options = {"stop_when_decided": rules} if stop_when_decided and method != "oracle" else {}
         planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
@@ -712,6 +732,8 @@ def register(subparsers) -> None:
                    help="run directory (with --dataset all: one subfolder per set)")
     p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
     p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
+    p.add_argument("--shard", metavar="I/N", help="only shard I of N of the tasks (every N-th task by id, "
+                   "from the I-th), so that N machines share a row; `mldt merge` joins the N run directories")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; those that "
                         "change the answers are recorded in the run's manifest, so a run made without them "
@@ -742,6 +764,9 @@ def cmd_eval(args) -> int:
     name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
                     replay=bool(args.replay))
     try:
+        shard = parse_shard(args.shard) if args.shard else None
+        if shard is not None and args.run_dir is None:
+            name += f"-shard{shard[0]}of{shard[1]}"
         backend = open_model(args.method, args.model, args.adapter, args.replay, llm.parse_settings(args.set))
         everything = []
         for dataset in datasets:
@@ -752,7 +777,7 @@ def cmd_eval(args) -> int:
             records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
                                        grammar=args.grammar, rules=args.rules, limit=args.limit,
                                        model=args.model, adapter=args.adapter, planner=planner,
-                                       stop_when_decided=args.stop_when_decided,
+                                       stop_when_decided=args.stop_when_decided, shard=shard,
                                        order=not (args.no_order or args.planner))  # plugin code runs once
             everything += records
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
