@@ -1,6 +1,5 @@
-"""A real VirtualHome scene and program (../shared/fixtures/virtualhome/, beside the repository): the
-graph loads, and the "Write an email" program run under `vh` rules reproduces the fixture's
-final_graph. Skipped where the fixture folder is absent."""
+"""A real VirtualHome scene and program (tests/fixtures/virtualhome/, MIT, see its README): the graph
+loads, and the "Write an email" program run under `vh` rules reproduces the fixture's final_graph."""
 import json
 from pathlib import Path
 
@@ -8,12 +7,9 @@ import pytest
 
 import sim
 
-FIXTURES = Path(__file__).resolve().parent.parent.parent / "shared" / "fixtures" / "virtualhome"
+FIXTURES = Path(__file__).resolve().parent / "fixtures" / "virtualhome"
 GRAPHS = FIXTURES / "TrimmedTestScene1_file1003_2.json"
 PROGRAM = FIXTURES / "TrimmedTestScene1_file1003_2_program.txt"
-
-pytestmark = pytest.mark.skipif(not (GRAPHS.is_file() and PROGRAM.is_file()),
-                                reason=f"VirtualHome fixture not found at {FIXTURES}")
 
 
 @pytest.fixture(scope="module")
