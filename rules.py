@@ -61,6 +61,17 @@ SQUEEZABLE = frozenset(("cleaning_solution", "tooth_paste", "shampoo", "food_pea
 _EMPTY: dict = {}
 _HANDS = ("HOLDS_RH", "HOLDS_LH")
 
+# Named options (docs/protocol-fidelity.md). The first three are fixes of VirtualHome bugs that change
+# final graphs; `vh` runs VirtualHome's own graphs unless they are asked for, `mldt` always has them.
+# UNITY is the set of relaxations the paper's successful Unity plans imply (mldt only by default).
+CARRY_TO_NEW_ROOM = "carry_to_new_room"        # a carried object moves INSIDE the room walked to
+STANDUP_LEAVES_SEAT = "standup_leaves_seat"    # standup removes the character's ON edge to the seat
+PLACEMENT_CHECKS = "placement_checks"          # no put on/in a held object, no ON/INSIDE cycle
+UNITY = "unity"
+VH_FIXES = (CARRY_TO_NEW_ROOM, STANDUP_LEAVES_SEAT, PLACEMENT_CHECKS)
+OPTIONS = VH_FIXES + (UNITY,)
+DEFAULT_OPTIONS = {"mldt": frozenset(OPTIONS), "vh": frozenset()}
+
 
 class Fail(NamedTuple):
     """A failed check: EAI class (M, A, S, U), message, missing precondition (atoms, for M)."""
@@ -72,9 +83,10 @@ class Fail(NamedTuple):
 class State:
     """The world during one execution: copy-on-write over the scene's edge indexes and node states."""
 
-    __slots__ = ("scene", "char", "_out", "_inn", "_owned", "_states", "_states_owned", "memo")
+    __slots__ = ("scene", "char", "_out", "_inn", "_owned", "_states", "_states_owned", "memo", "options",
+                 "opened")
 
-    def __init__(self, scene):
+    def __init__(self, scene, options: frozenset = frozenset()):
         self.scene = scene
         self.char = scene.character_id
         self._out = dict(scene._out)      # relation -> {node: {target: None}}; inner dicts shared
@@ -83,6 +95,8 @@ class State:
         self._states = scene._states      # node -> frozenset of states
         self._states_owned = False
         self.memo: dict[int, tuple[int, str]] = {}   # grab memo: obj -> (support, relation)
+        self.options = frozenset(options)
+        self.opened: frozenset = frozenset()          # containers the agent has opened (UNITY grabs)
 
     # ---- reading -------------------------------------------------------------------------------
     def targets(self, node: int, rel: str):
@@ -154,10 +168,28 @@ class State:
                 return hand
         return None
 
-    def inside_closed(self, node: int) -> bool:
-        """Ref 1.3: a *direct* INSIDE parent that is not a room and is CLOSED."""
-        return any(p not in self.scene._rooms and "CLOSED" in self._states[p]
+    def inside_closed(self, node: int, opened=()) -> bool:
+        """Ref 1.3: a *direct* INSIDE parent that is not a room and is CLOSED (and not in `opened`)."""
+        return any(p not in self.scene._rooms and "CLOSED" in self._states[p] and p not in opened
                    for p in self._out["INSIDE"].get(node, _EMPTY))
+
+    def near(self, node: int) -> bool:
+        """Close enough to operate `node`: `is_close`, or under UNITY anywhere in the node's room (the
+        paper's plans operate an appliance after walking to another object in its room)."""
+        return self.is_close(node) or (UNITY in self.options and self.room_of(node) is not None
+                                       and self.room_of(node) == self.room_of(self.char))
+
+    def placed_under(self, node: int, obj: int) -> bool:
+        """Whether `node` is `obj` or rests, through ON/INSIDE edges to non-rooms, on or in `obj`."""
+        todo, seen = [node], set()
+        while todo:
+            x = todo.pop()
+            if x == obj:
+                return True
+            seen.add(x)
+            todo.extend(p for rel in ("ON", "INSIDE") for p in self._out[rel].get(x, _EMPTY)
+                        if p not in seen and p not in self.scene._rooms)
+        return False
 
     # ---- writing (copy on write) -------------------------------------------------------------
     def _inner(self, table: dict, rel: str, node: int, direction: str) -> dict:
@@ -266,8 +298,11 @@ def _sitting(st: State) -> Fail | None:
 # ---- walk, find, grab -------------------------------------------------------------------------------
 
 def _walk_effects(st: State, target: int, room: int) -> None:
-    """Ref 2.1 effects, with carried objects moved INSIDE the room walked to (bug fix)."""
+    """Ref 2.1 effects. A carried object goes INSIDE the character's room before the walk, as in
+    VirtualHome (its WalkExecutor reads the room before the change), or with CARRY_TO_NEW_ROOM INSIDE
+    the room walked to."""
     char = st.char
+    carried_to = room if CARRY_TO_NEW_ROOM in st.options else st.room_of(char)
     st.clear_edges(char, ("INSIDE", "CLOSE", "FACING"))
     st.add_edge(char, "INSIDE", room)
     if not st.is_room(target):
@@ -280,7 +315,8 @@ def _walk_effects(st: State, target: int, room: int) -> None:
     for obj in st.held():
         st.clear_edges(obj, ("INSIDE", "CLOSE", "FACING"))
         st.add_close(char, obj)
-        st.add_edge(obj, "INSIDE", room)
+        if carried_to is not None:
+            st.add_edge(obj, "INSIDE", carried_to)
     if "CAN_OPEN" in st.props(target):
         for inner in list(st.sources(target, "INSIDE")):
             st.add_close(char, inner)
@@ -325,7 +361,7 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
         return Fail("S", f"{st.label(obj)} already grabbed")
     if not mldt and not st.is_close(obj):
         return _not_close(st, obj)
-    if st.inside_closed(obj):
+    if st.inside_closed(obj, st.opened if UNITY in st.options else ()):
         return _inside_closed(st, obj)
     hand = st.free_hand()
     if hand is None:
@@ -336,12 +372,7 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
             return Fail("M", f"{st.label(obj)} is not in any room")
         _walk_effects(st, obj, room)
     char = st.char
-    support = None
-    for rel in ("ON", "INSIDE", "CLOSE"):
-        support = next((x for x in st.targets(obj, rel) if not st.is_room(x)), None)
-        if support is not None:
-            support = (support, rel)
-            break
+    support = remembered_support(st, obj)
     st.clear_edges(obj, ("ON", "INSIDE", "CLOSE", "HOLDS_LH", "HOLDS_RH"))
     st.add_close(char, obj)
     st.add_edge(char, hand, obj)
@@ -349,8 +380,22 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
     if room is not None:
         st.add_edge(obj, "INSIDE", room)
     if support is not None:
+        if support[0] == char and not mldt:
+            st.add_edge(char, "CLOSE", char)        # VirtualHome's AddEdges does add this self edge
         st.add_close(char, support[0])
         st.memo = {**st.memo, obj: support}
+    return None
+
+
+def remembered_support(st: State, obj: int) -> tuple[int, str] | None:
+    """What grab remembers for putobjback, VirtualHome's `_find_first_node_from`: the first non-room
+    target of an ON, then INSIDE, then CLOSE edge of `obj`. VirtualHome scans each relation's targets in
+    the iteration order of a Python set of their ids; the kit does the same, so that the choice is the
+    same (deterministic: the order of a set of ints depends only on its ids and insertion order)."""
+    for rel in ("ON", "INSIDE", "CLOSE"):
+        for x in set(st.targets(obj, rel)):
+            if not st.is_room(x):
+                return x, rel
     return None
 
 
@@ -359,7 +404,7 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
 def _openable(st: State, x: int) -> Fail | None:
     if "CAN_OPEN" not in st.props(x) and st.cls(x) not in ("desk", "window"):
         return Fail("A", f"{st.label(x)} can not be opened")
-    if not st.is_close(x):
+    if not st.near(x):
         return _not_close(st, x)
     return None
 
@@ -371,11 +416,15 @@ def open_(st: State, ids, mldt: bool) -> Fail | None:
         return fail
     if st.free_hand() is None:
         return _no_free_hand(st)
+    unity = UNITY in st.options
     if "CLOSED" not in st.states(x):
+        if unity and "OPEN" in st.states(x):
+            return None                             # opening what is open: a no-op under UNITY
         return Fail("S", f"{st.label(x)} is not closed")
-    if "ON" in st.states(x):
+    if "ON" in st.states(x) and not unity:
         return Fail("S", f"{st.label(x)} is still on")
     st.set_states(x, ("CLOSED",), ("OPEN",))
+    st.opened = st.opened | {x}
     return None
 
 
@@ -385,6 +434,8 @@ def close(st: State, ids, mldt: bool) -> Fail | None:
     if fail:
         return fail
     if "OPEN" not in st.states(x):
+        if UNITY in st.options and "CLOSED" in st.states(x):
+            return None
         return Fail("S", f"{st.label(x)} is not open")
     st.set_states(x, ("OPEN",), ("CLOSED",))
     return None
@@ -394,9 +445,11 @@ def switchon(st: State, ids, mldt: bool) -> Fail | None:
     (x,) = ids
     if "HAS_SWITCH" not in st.props(x):
         return Fail("A", f"{st.label(x)} does not have a switch")
-    if not st.is_close(x):
+    if not st.near(x):
         return _not_close(st, x)
     if "OFF" not in st.states(x):
+        if UNITY in st.options and "ON" in st.states(x):
+            return None
         return Fail("S", f"{st.label(x)} is not off")
     if "PLUGGED_OUT" in st.states(x):
         return Fail("S", f"{st.label(x)} is unplugged")
@@ -449,6 +502,17 @@ def _put(st: State, obj: int, dest: int, rel: str) -> None:
         st.memo = {k: v for k, v in st.memo.items() if k != obj}
 
 
+def _misplaced(st: State, obj: int, dest: int) -> Fail | None:
+    """PLACEMENT_CHECKS: the target must not be held, nor rest on or in the object (no cycle)."""
+    if PLACEMENT_CHECKS not in st.options:
+        return None
+    if st.holding(dest):
+        return Fail("A", f"{st.label(dest)} is held by {st.label(st.char)}")
+    if st.placed_under(dest, obj):
+        return Fail("A", f"{st.label(dest)} is on or inside {st.label(obj)}")
+    return None
+
+
 def putback(st: State, ids, mldt: bool) -> Fail | None:
     obj, dest = ids
     if not st.holding(obj):
@@ -459,6 +523,9 @@ def putback(st: State, ids, mldt: bool) -> Fail | None:
         return Fail("A", f"{st.label(dest)} is not a surface")
     if mldt and obj == dest:
         return Fail("A", f"{st.label(obj)} cannot be put on itself")
+    fail = _misplaced(st, obj, dest)
+    if fail:
+        return fail
     _put(st, obj, dest, "ON")
     return None
 
@@ -474,6 +541,9 @@ def putin(st: State, ids, mldt: bool) -> Fail | None:
         return Fail("A", f"{st.label(dest)} is not open or is not openable")
     if mldt and obj == dest:
         return Fail("A", f"{st.label(obj)} cannot be put in itself")
+    fail = _misplaced(st, obj, dest)
+    if fail:
+        return fail
     _put(st, obj, dest, "INSIDE")
     return None
 
@@ -483,7 +553,15 @@ def putobjback(st: State, ids, mldt: bool) -> Fail | None:
     if obj not in st.memo or not st.holding(obj):
         return Fail("M", f"{st.label(obj)} not grabbed", (("HOLDS", obj),))
     support, rel = st.memo[obj]
-    _put(st, obj, support, "INSIDE" if rel == "INSIDE" else "ON")
+    # VirtualHome's PutBackExecutor puts it back with the remembered relation (ON, INSIDE or CLOSE),
+    # after its _check_puttable (whose failure it turns into a silent success: here a failure).
+    if not st.is_close(support):
+        return _not_close(st, support)
+    if rel == "INSIDE" and "CAN_OPEN" in st.props(support) and "OPEN" not in st.states(support):
+        return Fail("A", f"{st.label(support)} is not open or is not openable")
+    if support == st.char and not mldt:
+        st.add_edge(st.char, "CLOSE", st.char)
+    _put(st, obj, support, rel)
     return None
 
 
@@ -541,8 +619,9 @@ def standup(st: State, ids, mldt: bool) -> Fail | None:
     char = st.char
     if not st.states(char) & {"SITTING", "LYING"}:
         return Fail("S", f"{st.label(char)} is not sitting")
-    for seat in list(st.targets(char, "ON")):     # bug fix: standing up leaves the seat
-        st.remove_edge(char, "ON", seat)
+    if STANDUP_LEAVES_SEAT in st.options:         # VirtualHome keeps the character ON the seat
+        for seat in list(st.targets(char, "ON")):
+            st.remove_edge(char, "ON", seat)
     st.set_states(char, ("SITTING", "LYING"))
     return None
 

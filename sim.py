@@ -61,13 +61,17 @@ from collections.abc import Iterable, Mapping
 from typing import NamedTuple, Union
 
 import rules
-from rules import ARITY, MLDT_ACTIONS, PROPERTIES, RELATIONS, ROOMS_CATEGORY, STATES, UNSUPPORTED, State
+from rules import (ARITY, DEFAULT_OPTIONS, MLDT_ACTIONS, OPTIONS, PROPERTIES, RELATIONS, ROOMS_CATEGORY, STATES,
+                   UNITY, UNSUPPORTED, VH_FIXES, State)
 
 RULE_SETS = ("mldt", "vh")
 ERROR_TYPES = ("parse", "unknown_action", "unknown_object", "affordance", "missing_step", "wrong_order",
                "additional_step")
 _EAI_TYPE = {"A": "affordance", "S": "additional_step", "U": "unknown_object", "M": "missing_step"}
 MAX_EPISODE_LENGTH = 1000   # MLDT's max_episode_length
+# The oracle and subgoal_plans_compose keep VirtualHome's checks (mldt without UNITY): the oracle's plans,
+# and the datagen filter, stay what they were before the Unity relaxations.
+ORACLE_OPTIONS = DEFAULT_OPTIONS["mldt"] - {UNITY}
 
 
 class SceneError(ValueError):
@@ -488,7 +492,8 @@ def goal_recall(status: Mapping[str, tuple[int, int]]) -> float:
 @dataclass
 class Execution:
     """The outcome of `execute`. `skipped` lists (plan index, error type, message) of the non-fatal
-    `additional_step` failures that `vh` rules skip."""
+    `additional_step` failures that `vh` rules skip; `name_mismatches` (plan index, name, id, the id's
+    class) the lines run by id alone although their name is not the id's class (UNITY)."""
     executable: bool
     success: bool
     steps_run: int
@@ -500,6 +505,7 @@ class Execution:
     unmet: list[str]
     rules: str = "mldt"
     skipped: list[tuple[int, str, str]] = field(default_factory=list)
+    name_mismatches: list[tuple[int, str, int, str]] = field(default_factory=list)
     _state: State | None = field(default=None, repr=False, compare=False)
 
     def final_graph(self) -> dict:
@@ -522,8 +528,13 @@ def _state_graph(st: State) -> dict:
 
 
 def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rules: str = "mldt",
-            stop_at_goal: bool = True, max_steps: int | None = MAX_EPISODE_LENGTH) -> Execution:
+            stop_at_goal: bool = True, max_steps: int | None = MAX_EPISODE_LENGTH,
+            options: Iterable[str] | None = None) -> Execution:
     """Run `plan` (script lines or Steps) on `scene` under `rules`; never mutates `scene`.
+
+    `options` (names in rules.OPTIONS) replaces the rule set's DEFAULT_OPTIONS: `vh` with VH_FIXES has
+    the three graph-changing bug fixes, `mldt` without UNITY is the kit's rules before the Unity
+    relaxations (docs/protocol-fidelity.md).
 
     `steps_run` counts the plan lines run (a skipped `additional_step` line counts; a fatal line does
     not). Without `stop_at_goal`, success means the goal holds in the final state (EAI's scoring);
@@ -532,17 +543,22 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     if rules not in RULE_SETS:
         raise ValueError(f"unknown rule set {rules!r}; choose one of {', '.join(RULE_SETS)}")
     mldt = rules == "mldt"
+    options = DEFAULT_OPTIONS[rules] if options is None else frozenset(options)
+    if options - set(OPTIONS):
+        raise ValueError(f"unknown option(s) {', '.join(sorted(options - set(OPTIONS)))}; "
+                         f"choose from {', '.join(OPTIONS)}")
     keys = _parse_goal(goal) if goal is not None else None
-    st = State(scene)
+    st = State(scene, options)
     done: list[tuple] = []          # successful (function, ids), for the wrong-order replay
     skipped: list = []
+    mismatches: list = []
     reached = keys is not None and stop_at_goal and _met(st, keys)
     failed = error_type = message = None
     steps_run = 0
     if not reached:
         limit = len(plan) if max_steps is None else min(len(plan), max_steps)
         for i in range(limit):
-            fail = _run_line(st, plan[i], i, mldt, done)
+            fail = _run_line(st, plan[i], i, mldt, done, mismatches)
             if fail is not None:
                 etype, text = fail
                 if etype == "additional_step" and not mldt:
@@ -561,11 +577,14 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     return Execution(executable=failed is None, success=bool(reached), steps_run=steps_run,
                      failed_step=failed, error_type=error_type, message=message, goal_status=status,
                      gcr=goal_recall(status), unmet=[k for k, (m, n) in status.items() if m < n],
-                     rules=rules, skipped=skipped, _state=st)
+                     rules=rules, skipped=skipped, name_mismatches=mismatches, _state=st)
 
 
-def _run_line(st: State, line, i: int, mldt: bool, done: list) -> tuple[str, str] | None:
-    """Run one plan line on `st`; return (error type, message) on failure, None on success."""
+def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list | None = None
+              ) -> tuple[str, str] | None:
+    """Run one plan line on `st`; return (error type, message) on failure, None on success. Under
+    UNITY a name that is not the id's class is looked up by id alone (as the paper's code and Unity
+    do) and noted in `mismatches`."""
     step = line if isinstance(line, Step) else parse_line(line)
     if isinstance(step, ScriptError):
         return step.error_type, f'{step.message} when executing "{str(line).strip()}"'
@@ -580,8 +599,11 @@ def _run_line(st: State, line, i: int, mldt: bool, done: list) -> tuple[str, str
         if cls is None:
             return "unknown_object", f'<{name}> ({nid}) cannot be found when executing "{_render(step, i + 1)}"'
         if cls != name and cls.lower().replace("_", "") != name.replace("_", ""):
-            return "unknown_object", (f"<{name}> ({nid}) cannot be found: node {nid} is <{cls}> "
-                                      f'when executing "{_render(step, i + 1)}"')
+            if UNITY not in st.options:
+                return "unknown_object", (f"<{name}> ({nid}) cannot be found: node {nid} is <{cls}> "
+                                          f'when executing "{_render(step, i + 1)}"')
+            if mismatches is not None:
+                mismatches.append((i, name, nid, cls))
         ids.append(nid)
     fn = rules.ACTIONS[action]
     fail = fn(st, ids, mldt)
@@ -589,14 +611,14 @@ def _run_line(st: State, line, i: int, mldt: bool, done: list) -> tuple[str, str
         done.append((fn, ids))
         return None
     etype = _EAI_TYPE[fail.kind]
-    if fail.kind == "M" and fail.pre and _held_before(st.scene, done, fail.pre, mldt):
+    if fail.kind == "M" and fail.pre and _held_before(st, done, fail.pre, mldt):
         etype = "wrong_order"
     return etype, f'{fail.text} when executing "{_render(step, i + 1)}"'
 
 
-def _held_before(scene: Scene, done: list, pre: tuple, mldt: bool) -> bool:
+def _held_before(now: State, done: list, pre: tuple, mldt: bool) -> bool:
     """Whether the precondition held in the initial state or after some successful step (replayed)."""
-    st = State(scene)
+    st = State(now.scene, now.options)
     if all(rules.atom_holds(st, a) for a in pre):
         return True
     for fn, ids in done:
@@ -661,7 +683,7 @@ def oracle(scene: Scene, goal: Mapping[str, int]) -> list[Subtask]:
             reason = reason or str(err)
             continue
         plan = [s for sub in subtasks for s in sub.steps]
-        result = execute(scene, plan, goal, rules="mldt")
+        result = execute(scene, plan, goal, rules="mldt", options=ORACLE_OPTIONS)
         if result.success:
             return subtasks
         reason = reason or f"the plan fails: {result.message or 'goal not reached'}"
@@ -680,14 +702,14 @@ def subgoal_plans_compose(scene: Scene, goal: Mapping[str, int]) -> bool:
         plan = [line for group in goal_groups(goal) for line in oracle_plan(scene, group)]
     except OracleError:
         return False
-    return execute(scene, plan, goal).success
+    return execute(scene, plan, goal, options=ORACLE_OPTIONS).success
 
 
 def _plan_groups(scene: Scene, groups: list[dict[str, int]], defer_switchon: bool = False) -> list[Subtask]:
     """Plan the groups in order on one evolving state. `defer_switchon` (the last resort, when appliances
     that get switched on hold each other's goal objects) moves to the end of the plan every switch-on
     whose appliance holds an object a later group will take."""
-    st = State(scene)
+    st = State(scene, ORACLE_OPTIONS)
     subtasks: list[Subtask] = []
     deferred: list[int] = []
 

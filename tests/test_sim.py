@@ -175,14 +175,20 @@ def test_goal_already_met_before_any_step(scene):
     assert result.success and result.executable and result.steps_run == 0
 
 
-def test_unknown_id_and_name_mismatch_are_unknown_object(scene):
+def test_unknown_id_is_unknown_object_and_a_name_mismatch_only_under_vh(scene):
+    plan = ["[walk] <livingroom> (2)", "[grab] <apple> (20)"]
     for rules in ("mldt", "vh"):
         r = sim.execute(scene, ["[walk] <apple> (999)"], rules=rules)
         assert (r.error_type, r.failed_step) == ("unknown_object", 0)
         assert r.message.startswith("<apple> (999) cannot be found")
-        r = sim.execute(scene, ["[walk] <livingroom> (2)", "[grab] <apple> (20)"], rules=rules)
-        assert r.error_type == "unknown_object" and r.failed_step == 1
-        assert "node 20 is <plate>" in r.message
+    r = sim.execute(scene, plan, rules="vh")
+    assert r.error_type == "unknown_object" and r.failed_step == 1
+    assert "node 20 is <plate>" in r.message and r.name_mismatches == []
+    r = sim.execute(scene, plan)               # mldt: by id alone, as the paper's code and Unity
+    assert r.executable and r.name_mismatches == [(1, "apple", 20, "plate")]
+    assert sim.check_goal(r, {"holds_plate_3": 1}) == {"holds_plate_3": (1, 1)}
+    r = sim.execute(scene, plan, options=sim.ORACLE_OPTIONS)
+    assert r.error_type == "unknown_object" and r.failed_step == 1
 
 
 def test_mldt_rejects_actions_outside_its_seven(scene):
@@ -308,8 +314,10 @@ def test_oracle_on_generated_tasks_succeeds_and_per_subgoal_plans_concatenate():
         assert result.steps_run == len(plan)   # no wasted steps: the last one reaches the goal
         groups = sim.goal_groups(goal)
         per_group = [sim.oracle(scene, group) for group in groups]
-        composed = sim.execute(scene, [s for subs in per_group for sub in subs for s in sub.steps], goal)
+        concatenated = [s for subs in per_group for sub in subs for s in sub.steps]
+        composed = sim.execute(scene, concatenated, goal, options=sim.ORACLE_OPTIONS)
         assert composed.success == sim.subgoal_plans_compose(scene, goal)
+        assert sim.execute(scene, concatenated, goal).success    # Unity opens a switched-on appliance
         switched_before = set()     # appliances an earlier subgoal switches on
         conflict = False
         for group, subs in zip(groups, per_group):

@@ -25,8 +25,8 @@ def s(action, *names):
     return " ".join([f"[{action}]"] + [L[n] for n in names])
 
 
-def run(plan, rules="vh", scene=SCENE):
-    return sim.execute(scene, plan, rules=rules)
+def run(plan, rules="vh", scene=SCENE, options=None):
+    return sim.execute(scene, plan, rules=rules, options=options)
 
 
 def edges(result):
@@ -65,17 +65,17 @@ FAILURES = [  # rule, rules, plan (the last line fails), error type, message bef
      "wrong_order", "<character> (3) does not have a free hand"),
     ("2.5 open: CAN_OPEN", "vh", [s("walk", "sofa"), s("open", "sofa")], "affordance",
      "<sofa> (30) can not be opened"),
-    ("2.5 open: close", "mldt", [s("open", "cabinet")], "missing_step",
+    ("2.5 open: close", "vh", [s("open", "cabinet")], "missing_step",
      "<character> (3) is not close to <cabinet> (15)"),
-    ("2.5 close: close", "mldt", [s("close", "bookshelf")], "missing_step",
+    ("2.5 close: close", "vh", [s("close", "bookshelf")], "missing_step",
      "<character> (3) is not close to <bookshelf> (16)"),
     ("2.5 open: a free hand", "vh", HOLD_TWO + [s("walk", "cabinet"), s("open", "cabinet")], "wrong_order",
      "<character> (3) does not have a free hand"),
-    ("2.5 open: CLOSED", "mldt", [s("walk", "bookshelf"), s("open", "bookshelf")], "additional_step",
+    ("2.5 open: CLOSED", "vh", [s("walk", "bookshelf"), s("open", "bookshelf")], "additional_step",
      "<bookshelf> (16) is not closed"),
-    ("2.5 close: OPEN", "mldt", [s("walk", "cabinet"), s("close", "cabinet")], "additional_step",
+    ("2.5 close: OPEN", "vh", [s("walk", "cabinet"), s("close", "cabinet")], "additional_step",
      "<cabinet> (15) is not open"),
-    ("2.5 open: not while switched on", "mldt",
+    ("2.5 open: not while switched on", "vh",
      [s("walk", "microwave"), s("switchon", "microwave"), s("open", "microwave")], "additional_step",
      "<microwave> (12) is still on"),
     ("2.6 putback: holding the object", "mldt", [s("walk", "coffeetable"), s("putback", "plate", "coffeetable")],
@@ -99,9 +99,9 @@ FAILURES = [  # rule, rules, plan (the last line fails), error type, message bef
     ("2.6 putobjback: a grab memo", "vh", [s("putobjback", "plate")], "missing_step", "<plate> (20) not grabbed"),
     ("2.7 switchon: HAS_SWITCH", "mldt", [s("walk", "kitchentable"), s("switchon", "kitchentable")],
      "affordance", "<kitchentable> (10) does not have a switch"),
-    ("2.7 switchon: close", "mldt", [s("switchon", "tv")], "missing_step",
+    ("2.7 switchon: close", "vh", [s("switchon", "tv")], "missing_step",
      "<character> (3) is not close to <tv> (31)"),
-    ("2.7 switchon: OFF", "mldt", [s("walk", "lamp"), s("switchon", "lamp")], "additional_step",
+    ("2.7 switchon: OFF", "vh", [s("walk", "lamp"), s("switchon", "lamp")], "additional_step",
      "<lamp> (33) is not off"),
     ("2.7 switchon: not unplugged", "vh", [s("walk", "lamp"), s("switchoff", "lamp"), s("switchon", "lamp")],
      "additional_step", "<lamp> (33) is unplugged"),
@@ -257,10 +257,13 @@ def test_2_1_walk_to_object_makes_its_surface_close_not_its_neighbours():
     assert (CHAR, "CLOSE", 14) in e and (CHAR, "CLOSE", 23) not in e
 
 
-def test_2_1_walk_carries_held_objects_into_the_new_room():
-    e = edges(run([s("walk", "coffeetable"), s("grab", "plate"), s("walk", "kitchen")]))
-    assert (20, "INSIDE", 1) in e and (20, "INSIDE", 2) not in e      # bug fix: not the old room
+def test_2_1_walk_leaves_held_objects_in_the_old_room_unless_fixed():
+    plan = [s("walk", "coffeetable"), s("grab", "plate"), s("walk", "kitchen")]
+    e = edges(run(plan))
+    assert (20, "INSIDE", 2) in e and (20, "INSIDE", 1) not in e      # VirtualHome: the old room
     assert (CHAR, "CLOSE", 20) in e and (20, "CLOSE", CHAR) in e
+    for fixed in (run(plan, options=[sim.rules.CARRY_TO_NEW_ROOM]), run(plan, "mldt")):
+        assert (20, "INSIDE", 1) in edges(fixed) and (20, "INSIDE", 2) not in edges(fixed)
 
 
 def test_2_1_walk_clears_facing():
@@ -336,7 +339,8 @@ def test_2_6_putback_effects():
     e = edges(run(plan))
     assert (20, "ON", 10) in e and (20, "CLOSE", 10) in e and (10, "CLOSE", 20) in e
     assert (CHAR, "CLOSE", 10) in e and (CHAR, "HOLDS_RH", 20) not in e
-    assert (20, "INSIDE", 1) in e
+    assert (20, "INSIDE", 2) in e                     # carried from the livingroom (VirtualHome)
+    assert (20, "INSIDE", 1) in edges(run(plan, options=sim.VH_FIXES))
 
 
 def test_2_6_putin_effects_and_memo_cleared():
@@ -345,7 +349,7 @@ def test_2_6_putin_effects_and_memo_cleared():
     r = run(plan)
     assert r.executable and not r.skipped             # the memo was cleared: it can be grabbed again
     e = edges(run(plan[:-1]))
-    assert (20, "INSIDE", 11) in e and (20, "INSIDE", 1) in e
+    assert (20, "INSIDE", 11) in e and (20, "INSIDE", 2) in e
     assert sim.check_goal(run(plan[:-1]), {"inside_plate_11": 1}) == {"inside_plate_11": (1, 1)}
 
 
@@ -384,7 +388,9 @@ def test_2_8_sit_effects_and_standup():
     assert (CHAR, "ON", 30) in e and (CHAR, "FACING", 31) in e and "SITTING" in states(r, CHAR)
     assert run([s("walk", "sofa"), s("sit", "sofa"), s("lookat", "tv")]).executable
     r = run([s("walk", "sofa"), s("sit", "sofa"), s("standup")])
-    assert "SITTING" not in states(r, CHAR) and (CHAR, "ON", 30) not in edges(r)   # bug fix: leaves the seat
+    assert "SITTING" not in states(r, CHAR) and (CHAR, "ON", 30) in edges(r)   # VirtualHome keeps it
+    r = run([s("walk", "sofa"), s("sit", "sofa"), s("standup")], options=[sim.rules.STANDUP_LEAVES_SEAT])
+    assert "SITTING" not in states(r, CHAR) and (CHAR, "ON", 30) not in edges(r)
 
 
 def test_2_9_turnto_sets_facing_and_lookat_then_passes():
