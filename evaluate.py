@@ -295,6 +295,7 @@ def run_task(task, planner, backend, rules: str = "mldt") -> dict:
         steps_run=execution.steps_run, failed_step=execution.failed_step,
         error_type=execution.error_type, message=execution.message, gcr=execution.gcr,
         unmet=list(execution.unmet), skipped=[list(s) for s in getattr(execution, "skipped", [])],
+        name_mismatches=[list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
         goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
         exec_seconds=time.perf_counter() - exec_started)
     record["seconds"] = time.perf_counter() - started

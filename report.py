@@ -184,14 +184,16 @@ def error_types(cells: dict) -> list[str]:
 def error_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     """Share of tasks (percent, pooled) that ended on each error type; executable = no error."""
     types = error_types(cells)
-    header = (["method", "configuration", "tasks", "executable %", "empty plan %", "runaway %"]
-              + [f"{t} %" for t in types])
+    header = (["method", "configuration", "tasks", "executable %", "empty plan %", "runaway %",
+               "name mismatch (tasks)"] + [f"{t} %" for t in types])
     rows = []
     for key in ordered_keys(cells):
-        m = metrics(pooled(cells, key))
+        records = pooled(cells, key)
+        m = metrics(records)
+        mismatched = sum(bool(r.get("name_mismatches")) for r in records)
         rows.append([key[0], key[1], str(m["n"]), fmt(m["exe"]),
-                     fmt(evaluate.percent(m["empty_plans"], m["n"])), fmt(evaluate.percent(m["runaway"], m["n"]))]
-                    + [fmt(evaluate.percent(m["errors"].get(t, 0), m["n"])) for t in types])
+                     fmt(evaluate.percent(m["empty_plans"], m["n"])), fmt(evaluate.percent(m["runaway"], m["n"])),
+                     str(mismatched)] + [fmt(evaluate.percent(m["errors"].get(t, 0), m["n"])) for t in types])
     return header, rows
 
 
@@ -423,7 +425,9 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
          error_table(cells), "A task has at most one error: execution stops at the first failing step. "
          "prompt_too_long: the prompt did not fit the model's context (no plan). empty plan: executable "
          "tasks whose plan has no step (counted executable, as in the paper). runaway: tasks with a "
-         "completion that ran to its token cap (finish_reason length), whatever the task's outcome."),
+         "completion that ran to its token cap (finish_reason length), whatever the task's outcome. name "
+         "mismatch: tasks with a plan line whose object name is not its id's class, which mldt rules run by "
+         "id alone (as the paper's code and Unity do) and vh rules refuse."),
         ("costs", "Goal-condition recall and cost per task, pooled", cost_table(cells),
          "GCR (micro): met goal conditions / all goal conditions over all tasks; task mean: the mean of "
          "per-task recall. Calls, tokens and seconds are means per task: seconds is the wall time of "

@@ -179,17 +179,6 @@ class State:
         return self.is_close(node) or (UNITY in self.options and self.room_of(node) is not None
                                        and self.room_of(node) == self.room_of(self.char))
 
-    def placed_under(self, node: int, obj: int) -> bool:
-        """Whether `node` is `obj` or rests, through ON/INSIDE edges to non-rooms, on or in `obj`."""
-        todo, seen = [node], set()
-        while todo:
-            x = todo.pop()
-            if x == obj:
-                return True
-            seen.add(x)
-            todo.extend(p for rel in ("ON", "INSIDE") for p in self._out[rel].get(x, _EMPTY)
-                        if p not in seen and p not in self.scene._rooms)
-        return False
 
     # ---- writing (copy on write) -------------------------------------------------------------
     def _inner(self, table: dict, rel: str, node: int, direction: str) -> dict:
@@ -503,13 +492,11 @@ def _put(st: State, obj: int, dest: int, rel: str) -> None:
 
 
 def _misplaced(st: State, obj: int, dest: int) -> Fail | None:
-    """PLACEMENT_CHECKS: the target must not be held, nor rest on or in the object (no cycle)."""
-    if PLACEMENT_CHECKS not in st.options:
-        return None
-    if st.holding(dest):
+    """PLACEMENT_CHECKS: the target must not be held (so not the object itself). That also rules out
+    every ON/INSIDE cycle: grab removes whatever rests on or in the object it takes, so while the
+    object is held nothing rests on it, and a cycle could only close through a held target."""
+    if PLACEMENT_CHECKS in st.options and st.holding(dest):
         return Fail("A", f"{st.label(dest)} is held by {st.label(st.char)}")
-    if st.placed_under(dest, obj):
-        return Fail("A", f"{st.label(dest)} is on or inside {st.label(obj)}")
     return None
 
 

@@ -1,11 +1,13 @@
 """Property-based tests (hypothesis): random action sequences on generated scenes never break the
 world's invariants, under both rule sets; the oracle always succeeds on generated tasks."""
 import copy
+import functools
 import random
 
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
+import datagen
 import sim
 from rules import ARITY
 from test_sim_world import make_graph, make_goal
@@ -30,7 +32,23 @@ def scene_and_plan(draw, max_len=14):
     return graph, plan
 
 
-def _invariants(scene, result):
+def _placement_cycle(scene):
+    """A node that is ON/INSIDE itself or on an ON/INSIDE cycle through non-rooms, else None."""
+    for start in scene.node_ids():
+        todo, seen = [p for rel in ("ON", "INSIDE") for p in scene.targets(start, rel)], set()
+        while todo:
+            x = todo.pop()
+            if x == start:
+                return start
+            if x not in seen and not scene.is_room(x):
+                seen.add(x)
+                todo.extend(p for rel in ("ON", "INSIDE") for p in scene.targets(x, rel))
+    return None
+
+
+def _invariants(scene, result, placement=True):
+    """The world's invariants; with `placement` (mldt, or vh with VH_FIXES) also nothing ON or INSIDE
+    itself and no ON/INSIDE cycle (VirtualHome's own rules allow both: tests/test_sim_unity.py)."""
     graph = result.final_graph()
     reloaded = sim.Scene.from_graph(graph)     # no dangling edge, no OPEN+CLOSED, every node in a room
     char = scene.character_id
@@ -44,6 +62,8 @@ def _invariants(scene, result):
             assert nid in held or reloaded.room_of(nid) is not None     # held or somewhere
     for obj in held:
         assert not reloaded.targets(obj, "ON")      # a held object rests on nothing
+    if placement:
+        assert _placement_cycle(reloaded) is None
 
 
 MLDT_VERBS = ["walk", "grab", "open", "close", "putin", "putback", "switchon", "find"]
@@ -70,6 +90,8 @@ def _draw_step(data, scene, state, rules):
             lambda i: "GRABBABLE" in props(i))
         kind = "CAN_OPEN" if action == "putin" else "SURFACES"
         args = [obj, pick(lambda i: kind in props(i), lambda i: "OPEN" in state.states(i) or kind != "CAN_OPEN")]
+        if held and data.draw(st.integers(0, 1)) == 0:        # onto a held object, or itself (defect 11)
+            args[1] = data.draw(st.sampled_from(held))
     elif action == "grab":
         args = [pick(lambda i: "GRABBABLE" in props(i), lambda i: not state.inside_closed(i))]
     elif action in ("open", "close"):
@@ -87,20 +109,26 @@ def _draw_step(data, scene, state, rules):
     return [line]
 
 
+CONFIGURATIONS = [("mldt", None), ("vh", None), ("vh", sim.VH_FIXES), ("mldt", sim.ORACLE_OPTIONS)]
+
+
 @SETTINGS
-@given(st.integers(0, 10_000), st.integers(1, 10), st.sampled_from(sim.RULE_SETS), st.data())
-def test_random_plans_keep_invariants(seed, n_objects, rules, data):
+@given(st.integers(0, 10_000), st.integers(1, 10), st.sampled_from(CONFIGURATIONS), st.data())
+def test_random_plans_keep_invariants(seed, n_objects, configuration, data):
+    rules, options = configuration
+    placement = options is not None or rules == "mldt"
     scene = sim.Scene.from_graph(make_graph(random.Random(seed), n_objects=n_objects, cabinets=2))
     before = copy.deepcopy(scene.to_graph())
     plan: list[str] = []
-    previous = sim.execute(scene, plan, rules=rules)
+    run = functools.partial(sim.execute, rules=rules, options=options)
+    previous = run(scene, plan)
     queue: list[str] = []
     for k in range(data.draw(st.integers(1, 30))):
         if not queue:
             queue = _draw_step(data, scene, previous._state, rules)
         plan.append(queue.pop(0))
-        result = sim.execute(scene, plan, rules=rules)
-        _invariants(scene, result)
+        result = run(scene, plan)
+        _invariants(scene, result, placement)
         failed_here = result.failed_step == k or any(i == k for i, _, _ in result.skipped)
         if failed_here:
             assert result.final_graph() == previous.final_graph()   # a failed step changes nothing
@@ -111,8 +139,8 @@ def test_random_plans_keep_invariants(seed, n_objects, rules, data):
             assert rules == "mldt" or result.error_type != "additional_step"
             break
         previous = result
-    final = sim.execute(scene, plan, rules=rules)
-    again = sim.execute(scene, plan, rules=rules)                  # deterministic
+    final = run(scene, plan)
+    again = run(scene, plan)                                        # deterministic
     assert again.final_graph() == final.final_graph()
     assert (again.executable, again.failed_step, again.message, again.skipped) == \
         (final.executable, final.failed_step, final.message, final.skipped)
@@ -152,3 +180,28 @@ def test_oracle_plans_succeed_and_goal_status_is_consistent(seed):
     if plan:
         assert not sim.execute(scene, plan[:-1], goal).success
     assert sim.oracle_plan(scene, goal) == plan                          # deterministic
+
+
+TASK_SCENES = [t.scene for t in datagen.load_tasks("indistribution")[:10]]
+
+
+@SETTINGS
+@given(st.sampled_from(TASK_SCENES), st.sampled_from(CONFIGURATIONS), st.data())
+def test_random_put_plans_never_place_an_object_on_itself_or_in_a_cycle(scene, configuration, data):
+    """Random grabs and puts among the goal objects of real task scenes (plates are grabbable
+    surfaces: defect 11): under mldt and vh with VH_FIXES the placement invariants hold and no object
+    is ever in two hands; under VirtualHome's own vh rules only the hands invariant is asserted."""
+    rules, options = configuration
+    things = [i for i in scene.node_ids() if "GRABBABLE" in scene.properties_of(i)]
+    things = [i for i in things if "SURFACES" in scene.properties_of(i)][:3] + things[:2]
+    containers = [i for i in scene.node_ids() if "CAN_OPEN" in scene.properties_of(i)][:3]
+    plan = []
+    for _ in range(data.draw(st.integers(2, 16))):
+        action = data.draw(st.sampled_from(["grab", "grab", "putback", "putin", "open"]))
+        obj = data.draw(st.sampled_from(things if action != "open" else containers))
+        args = (obj, data.draw(st.sampled_from(things))) if action in ("putback", "putin") else (obj,)
+        plan += [sim.format_step(sim.Step("walk", ((scene.class_of(args[-1]), args[-1]),))),
+                 sim.format_step(sim.Step(action, tuple((scene.class_of(i), i) for i in args)))]
+    result = sim.execute(scene, plan, rules=rules, options=options)
+    _invariants(scene, result, placement=options is not None or rules == "mldt")
+    event("rules=%s options=%s executable=%s" % (rules, options is not None, result.executable))
