@@ -10,7 +10,7 @@ PY     := $(VENV)/bin/python
 LLAMA_CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON
 PYTEST_ARGS ?=
 
-.PHONY: all venv install model test reproduce data bench finetune clean
+.PHONY: all venv install model peers test reproduce data bench finetune clean
 
 all: test
 
@@ -30,7 +30,12 @@ install: $(VENV)/.installed-dev
 model: | $(PY)
 	$(PY) fetch.py smollm2-135m
 
-test: install model
+# VirtualHome's executor and EAI's programs (MIT wheels, no dependencies), sha256-checked, cached in
+# .peers/ for tests/test_vh_peers.py and bench/vh_agreement.py; offline, it warns and those tests skip.
+peers: | $(PY)
+	$(PY) bench/vh_peers.py fetch
+
+test: install model peers
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 reproduce: install model
@@ -65,5 +70,5 @@ finetune: install $(VENV)/.installed-train model
 
 clean:
 	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune \
-		results/report data/corpus
+		results/report data/corpus .peers
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +

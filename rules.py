@@ -70,7 +70,7 @@ PLACEMENT_CHECKS = "placement_checks"          # no put on/in a held object, no 
 UNITY = "unity"
 VH_FIXES = (CARRY_TO_NEW_ROOM, STANDUP_LEAVES_SEAT, PLACEMENT_CHECKS)
 OPTIONS = VH_FIXES + (UNITY,)
-DEFAULT_OPTIONS = {"mldt": frozenset(OPTIONS), "vh": frozenset()}
+DEFAULT_OPTIONS = {"mldt": frozenset(VH_FIXES), "vh": frozenset()}
 
 
 class Fail(NamedTuple):
@@ -325,6 +325,8 @@ def walk(st: State, ids, mldt: bool) -> Fail | None:
     if mldt and st.inside_closed(target):
         return _inside_closed(st, target)
     _walk_effects(st, target, room)
+    if target == st.char and not mldt:
+        st.add_edge(target, "CLOSE", target)       # VirtualHome's walk to the character itself
     return None
 
 
@@ -486,6 +488,8 @@ def _put(st: State, obj: int, dest: int, rel: str) -> None:
         st.remove_edge(st.char, hand, obj)
     st.add_close(st.char, dest)
     st.add_close(obj, dest)
+    if obj == dest:                     # only vh without PLACEMENT_CHECKS: VirtualHome adds the self edge
+        st.add_edge(obj, "CLOSE", obj)
     st.add_edge(obj, rel, dest)
     if obj in st.memo:
         st.memo = {k: v for k, v in st.memo.items() if k != obj}

@@ -3,7 +3,7 @@ transcript (as `make reproduce` does) under the rules before the Unity relaxatio
 and per row the script counts the tasks whose outcome (success, executable, error type) changes and
 the tasks that would need model completions that the transcript store does not hold.
 
-    python bench/rules_impact.py [--limit N] [--runs NAME,...] [--list]
+    python bench/rules_impact.py [--limit N] [--runs NAME,...] [--list] [--new OPTION,...]
 
 --list prints every task that changes or needs completions. Writes results/bench/rules_impact.json.
 """
@@ -24,8 +24,9 @@ import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import rules  # noqa: E402
 
-OLD = frozenset((rules.CARRY_TO_NEW_ROOM, rules.STANDUP_LEAVES_SEAT))   # mldt before the Unity relaxations
-NEW = rules.DEFAULT_OPTIONS["mldt"]
+OLD = frozenset((rules.CARRY_TO_NEW_ROOM, rules.STANDUP_LEAVES_SEAT))   # mldt before issue 35 / defect 11
+NEW = frozenset(rules.OPTIONS)                                           # with the checks and UNITY
+DEFAULT = rules.DEFAULT_OPTIONS["mldt"]
 
 
 def outcome(task, planner, backend, options: frozenset):
@@ -37,11 +38,12 @@ def outcome(task, planner, backend, options: frozenset):
     except llm.TranscriptMissing:
         return "missing"
     finally:
-        rules.DEFAULT_OPTIONS["mldt"] = NEW
+        rules.DEFAULT_OPTIONS["mldt"] = DEFAULT
     return record["success"], record["executable"], record["error_type"], len(record.get("name_mismatches", []))
 
 
-def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None) -> dict:
+def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None,
+               options: frozenset = NEW) -> dict:
     settings = manifest["settings"]
     options = {"stop_when_decided": settings.get("rules", "mldt")} \
         if manifest["planner"].get("stop_when_decided") and settings["method"] != "oracle" else {}
@@ -52,7 +54,7 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
     changed, missing, old_sr, new_sr, mismatched = [], [], 0, 0, 0
     for task in tasks:
         old = outcome(task, planner, backend, OLD)
-        new = outcome(task, planner, backend, NEW)
+        new = outcome(task, planner, backend, options)
         if "missing" in (old, new):
             missing.append(task.task_id)
             continue
@@ -68,7 +70,9 @@ def main(argv=None) -> int:
     parser.add_argument("--limit", type=int, help="first N tasks of each row")
     parser.add_argument("--runs", help="comma-separated run names (default: every shipped run)")
     parser.add_argument("--list", action="store_true", help="print the task ids")
+    parser.add_argument("--new", help=f"comma-separated options of the new rules (default: {','.join(NEW)})")
     args = parser.parse_args(argv)
+    new = frozenset(args.new.split(",")) if args.new else NEW
     wanted = set(args.runs.split(",")) if args.runs else None
     out = {}
     print("run/dataset: tasks, outcome changed, need missing completions, successes old -> new, "
@@ -78,13 +82,13 @@ def main(argv=None) -> int:
             continue
         if manifest["settings"].get("rules", "mldt") != "mldt":
             continue
-        row = row_impact(manifest, transcript, dataset, args.limit)
+        row = row_impact(manifest, transcript, dataset, args.limit, new)
         out[f"{name}/{dataset}"] = row
         print(f"{name}/{dataset}: {row['tasks']}, {len(row['changed'])}, {len(row['missing'])}, "
               f"{row['success_old']} -> {row['success_new']}, {row['with_name_mismatch']}", flush=True)
         if args.list and (row["changed"] or row["missing"]):
             print(f"  changed: {' '.join(row['changed'])}\n  missing: {' '.join(row['missing'])}")
-    path = ROOT / "results" / "bench" / "rules_impact.json"
+    path = ROOT / "results" / "bench" / f"rules_impact{'-' + args.new.replace(',', '+') if args.new else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     evaluate.write_json_atomic(path, out)
     return 0

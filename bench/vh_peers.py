@@ -188,5 +188,8 @@ if __name__ == "__main__":
         for p in fetch():
             print(f"{p.name}: sha256 verified")
     except PeerError as err:
+        if err.unreachable:         # offline: `make test` goes on, and the peer tests skip saying why
+            print(f"warning: {err}; the peer tests will skip", file=sys.stderr)
+            sys.exit(0)
         print(f"error: {err}", file=sys.stderr)
         sys.exit(2)

@@ -184,7 +184,7 @@ def test_unknown_id_is_unknown_object_and_a_name_mismatch_only_under_vh(scene):
     r = sim.execute(scene, plan, rules="vh")
     assert r.error_type == "unknown_object" and r.failed_step == 1
     assert "node 20 is <plate>" in r.message and r.name_mismatches == []
-    r = sim.execute(scene, plan)               # mldt: by id alone, as the paper's code and Unity
+    r = sim.execute(scene, plan, options=sim.OPTIONS)    # mldt + UNITY: by id alone, as the paper's code
     assert r.executable and r.name_mismatches == [(1, "apple", 20, "plate")]
     assert sim.check_goal(r, {"holds_plate_3": 1}) == {"holds_plate_3": (1, 1)}
     r = sim.execute(scene, plan, options=sim.ORACLE_OPTIONS)
@@ -317,7 +317,7 @@ def test_oracle_on_generated_tasks_succeeds_and_per_subgoal_plans_concatenate():
         concatenated = [s for subs in per_group for sub in subs for s in sub.steps]
         composed = sim.execute(scene, concatenated, goal, options=sim.ORACLE_OPTIONS)
         assert composed.success == sim.subgoal_plans_compose(scene, goal)
-        assert sim.execute(scene, concatenated, goal).success    # Unity opens a switched-on appliance
+        assert sim.execute(scene, concatenated, goal, options=sim.OPTIONS).success   # Unity opens it when on
         switched_before = set()     # appliances an earlier subgoal switches on
         conflict = False
         for group, subs in zip(groups, per_group):

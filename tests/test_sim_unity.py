@@ -26,9 +26,11 @@ def run(plan, options, goal=None):
     return sim.execute(SCENE, plan, goal, rules="mldt", options=options)
 
 
-def test_mldt_default_has_the_relaxations_and_the_checks():
-    assert sim.DEFAULT_OPTIONS["mldt"] == UNITY == frozenset(rules.OPTIONS)
-    assert sim.DEFAULT_OPTIONS["vh"] == frozenset()
+def test_mldt_default_has_the_checks_and_unity_waits_for_the_rescore():
+    # UNITY changes how shipped rows replay and needs completions their stores lack
+    # (docs/protocol-fidelity.md): it becomes the default when those rows are rerun.
+    assert sim.DEFAULT_OPTIONS["mldt"] == sim.ORACLE_OPTIONS == frozenset(sim.VH_FIXES)
+    assert UNITY == frozenset(rules.OPTIONS) and sim.DEFAULT_OPTIONS["vh"] == frozenset()
 
 
 def test_1_grab_from_a_container_the_plan_opened_then_closed():
