@@ -363,7 +363,7 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
             return Fail("M", f"{st.label(obj)} is not in any room")
         _walk_effects(st, obj, room)
     char = st.char
-    support = remembered_support(st, obj)
+    support = remembered_support(st, obj, mldt)
     st.clear_edges(obj, ("ON", "INSIDE", "CLOSE", "HOLDS_LH", "HOLDS_RH"))
     st.add_close(char, obj)
     st.add_edge(char, hand, obj)
@@ -378,13 +378,25 @@ def grab(st: State, ids, mldt: bool) -> Fail | None:
     return None
 
 
-def remembered_support(st: State, obj: int) -> tuple[int, str] | None:
+def remembered_support(st: State, obj: int, mldt: bool = False) -> tuple[int, str] | None:
     """What grab remembers for putobjback, VirtualHome's `_find_first_node_from`: the first non-room
-    target of an ON, then INSIDE, then CLOSE edge of `obj`. VirtualHome scans each relation's targets in
-    the iteration order of a Python set of their ids; the kit does the same, so that the choice is the
-    same (deterministic: the order of a set of ints depends only on its ids and insertion order)."""
+    target of an ON, then INSIDE, then CLOSE edge of `obj`, "first" in the iteration order of the
+    Python set that VirtualHome's EnvironmentState.get_nodes_from builds: the targets of the edges
+    added during the episode, then `.update()` with the scene graph's targets (a dict keys view, in
+    edge order), less the removed ones. A set of ints iterates in an order fixed by its ids and this
+    construction, so the choice is deterministic and, on EAI's 518 programs, VirtualHome's. `mldt`
+    keeps the kit's earlier rule (the first in edge order), so that its shipped rows replay unchanged."""
     for rel in ("ON", "INSIDE", "CLOSE"):
-        for x in set(st.targets(obj, rel)):
+        now, original = st.targets(obj, rel), st.scene._out[rel].get(obj, _EMPTY)
+        if mldt:
+            found = next((x for x in now if not st.is_room(x)), None)
+            if found is not None:
+                return found, rel
+            continue
+        ids = {x for x in now if x not in original}
+        ids.update(original.keys())
+        ids.difference_update([x for x in original if x not in now])
+        for x in ids:
             if not st.is_room(x):
                 return x, rel
     return None

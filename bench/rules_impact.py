@@ -45,10 +45,10 @@ def outcome(task, planner, backend, options: frozenset):
 def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None,
                options: frozenset = NEW) -> dict:
     settings = manifest["settings"]
-    options = {"stop_when_decided": settings.get("rules", "mldt")} \
+    cut = {"stop_when_decided": settings.get("rules", "mldt")} \
         if manifest["planner"].get("stop_when_decided") and settings["method"] != "oracle" else {}
     planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                                grammar=settings.get("grammar", False), **options)
+                                grammar=settings.get("grammar", False), **cut)
     backend = reproduce.replay_backend(transcript, manifest["backend"])
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
     changed, missing, old_sr, new_sr, mismatched = [], [], 0, 0, 0

@@ -371,6 +371,19 @@ def test_2_6_putobjback_returns_the_object_to_its_support():
     assert (20, "ON", 14) in e and (CHAR, "HOLDS_RH", 20) not in e
 
 
+def test_2_6_putobjback_restores_the_remembered_relation():
+    e = edges(run([s("walk", "bookshelf"), s("grab", "milk"), s("putobjback", "milk")]))
+    assert (29, "INSIDE", 16) in e and (29, "ON", 16) not in e
+    # only CLOSE to the character: VirtualHome remembers (character, CLOSE), adds character CLOSE
+    # character at the grab, and puts it back CLOSE to the character, not ON it
+    plan = [s("walk", "coffeetable"), s("grab", "plate"), s("drop", "plate"), s("walk", "plate"),
+            s("grab", "plate")]
+    assert (CHAR, "CLOSE", CHAR) in edges(run(plan))
+    e = edges(run(plan + [s("putobjback", "plate")]))
+    assert {(20, "CLOSE", CHAR), (CHAR, "CLOSE", 20), (CHAR, "CLOSE", CHAR)} <= e and (20, "ON", CHAR) not in e
+    assert (CHAR, "CLOSE", CHAR) not in edges(run(plan, "mldt"))
+
+
 def test_2_7_switchon_effect_and_no_open_closed_interaction():
     plan = [s("walk", "microwave"), s("open", "microwave"), s("switchon", "microwave")]
     r = run(plan, "mldt")

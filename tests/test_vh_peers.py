@@ -29,6 +29,9 @@ agreement = _module("vh_agreement")
 # The programs whose ON/INSIDE/HOLDS graph differs, all from the kit's deliberate fix "already grabbed
 # also tests the hands": VirtualHome grabs an object that is already in one hand with the other.
 TWO_HANDS = {"file624_1", "file688_1"}
+# Programs whose strict match needs grab to remember the support VirtualHome's set order picks (a
+# door jamb, not the character, among 25 CLOSE targets).
+SET_ORDER = {"file180_1", "file211_1", "file241_1", "file287_2"}
 
 
 @pytest.fixture(scope="module")
@@ -51,12 +54,13 @@ def test_all_518_programs_are_there(programs):
 
 
 def test_a_sample_of_the_programs_under_vh_matches_the_recorded_graphs(programs):
-    sample = programs[::12] + [p for p in programs if p[0] in TWO_HANDS]
+    sample = programs[::12] + [p for p in programs if p[0] in TWO_HANDS | SET_ORDER]
     for name, lines, init, final in sample:
         ok, got = agreement.kit_run(lines, init)
         executable, states, loose, strict = agreement.compare(ok, got, final)
         assert executable and states, name
         assert loose == (name not in TWO_HANDS), name
+        assert strict or name not in SET_ORDER, name
         if name in TWO_HANDS:      # the recorded graph has the object in both hands
             assert {e[1] for e in agreement.edges(final, agreement.LOOSE) - agreement.edges(got)} == {"HOLDS_LH"}
     counts, _ = agreement.agreement(sample, "kit")
