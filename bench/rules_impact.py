@@ -51,7 +51,7 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
                                 grammar=settings.get("grammar", False), **cut)
     backend = reproduce.replay_backend(transcript, manifest["backend"])
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
-    changed, missing, old_sr, new_sr, mismatched = [], [], 0, 0, 0
+    changed, missing, old_sr, new_sr, old_exe, new_exe, mismatched = [], [], 0, 0, 0, 0, 0
     for task in tasks:
         old = outcome(task, planner, backend, OLD)
         new = outcome(task, planner, backend, options)
@@ -59,10 +59,12 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
             missing.append(task.task_id)
             continue
         old_sr, new_sr, mismatched = old_sr + old[0], new_sr + new[0], mismatched + bool(new[3])
+        old_exe, new_exe = old_exe + old[1], new_exe + new[1]
         if old[:3] != new[:3]:
             changed.append(task.task_id)
     return {"tasks": len(tasks), "changed": changed, "missing": missing, "success_old": old_sr,
-            "success_new": new_sr, "with_name_mismatch": mismatched}
+            "success_new": new_sr, "executable_old": old_exe, "executable_new": new_exe,
+            "with_name_mismatch": mismatched}
 
 
 def main(argv=None) -> int:
@@ -76,7 +78,7 @@ def main(argv=None) -> int:
     wanted = set(args.runs.split(",")) if args.runs else None
     out = {}
     print("run/dataset: tasks, outcome changed, need missing completions, successes old -> new, "
-          "with a name mismatch (new)")
+          "executable old -> new, with a name mismatch (new); old and new counted on the tasks that replay")
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
         if wanted and name not in wanted:
             continue
@@ -85,7 +87,8 @@ def main(argv=None) -> int:
         row = row_impact(manifest, transcript, dataset, args.limit, new)
         out[f"{name}/{dataset}"] = row
         print(f"{name}/{dataset}: {row['tasks']}, {len(row['changed'])}, {len(row['missing'])}, "
-              f"{row['success_old']} -> {row['success_new']}, {row['with_name_mismatch']}", flush=True)
+              f"{row['success_old']} -> {row['success_new']}, {row['executable_old']} -> {row['executable_new']}, "
+              f"{row['with_name_mismatch']}", flush=True)
         if args.list and (row["changed"] or row["missing"]):
             print(f"  changed: {' '.join(row['changed'])}\n  missing: {' '.join(row['missing'])}")
     path = ROOT / "results" / "bench" / f"rules_impact{'-' + args.new.replace(',', '+') if args.new else ''}.json"
