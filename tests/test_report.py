@@ -205,3 +205,24 @@ def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
     assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
     (dirs[1] / "manifest.json").write_text((dirs[1] / "manifest.json").read_text().replace("b" * 64, ""))
     assert len(report.gather(dirs)) == 1        # a run without a checksum is not a second adapter
+
+
+class _MismatchPlanner:
+    """A planner plugin whose plan names milk 301 a cup (a model's slip that the real models make)."""
+    name = "mismatch"
+
+    def plan(self, task, backend):
+        return mldt.PlanResult(plan=["[walk] <kitchentable> (123)", "[grab] <cup> (301)"])
+
+
+def test_a_name_mismatch_is_a_record_diagnostic_and_counted_in_the_error_breakdown(monkeypatch):
+    import sim
+    task = tiny_task(1)
+    record = evaluate.run_task(task, _MismatchPlanner(), None)       # VirtualHome's name check
+    assert (record["executable"], record["error_type"], record["name_mismatches"]) == (False, "unknown_object", [])
+    monkeypatch.setitem(sim.DEFAULT_OPTIONS, "mldt", frozenset(sim.OPTIONS))    # mldt with UNITY
+    unity = evaluate.run_task(task, _MismatchPlanner(), None)
+    assert unity["executable"] and unity["name_mismatches"] == [[1, "cup", 301, "milk"]]
+    cells = {("mismatch", "n0"): {"indistribution": {"records": [record, unity, unity]}}}
+    header, rows = report.error_table(cells)
+    assert rows[0][header.index("name mismatch (tasks)")] == "2"
