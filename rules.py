@@ -13,24 +13,32 @@ without the ` when executing "..."` suffix, and for `M` the precondition that wa
 conjunction of atoms, see `atom_holds`), from which `sim.execute` decides missing step versus wrong
 order.
 
-Rule sets (the reference is shared/reference/virtualhome-semantics.md, cited as "ref 2.4" and so on):
+Rule sets (the reference is shared/reference/virtualhome-semantics.md, cited as "ref 2.4" and so on;
+the named options and their evidence are in docs/protocol-fidelity.md):
 
-* `vh`: the EAI fork's evolving-graph rules (ref 2, 9) over the whole VirtualHome vocabulary, with the
-  bugs of ref 8 fixed: the current character node is read (sitting blocks walking, standup works);
-  find on a far target walks; a carried object moves INSIDE the room walked to; standup removes the
-  character's ON edge to the seat; "already grabbed" also tests the hands; putobjback fails honestly;
-  putoff does not crash; watch inside a closed thing fails; lookat_short/long fail as unsupported;
-  steps that VirtualHome lets succeed with a message (plugout while on) succeed silently.
+* `vh`: the EAI fork's evolving-graph rules (ref 2, 9) over the whole VirtualHome vocabulary, with
+  VirtualHome's final graphs by default (a carried object stays INSIDE the room left, standup keeps the
+  seat edge, putobjback restores the remembered relation, self CLOSE edges, objects may go on or in
+  held objects) and the bugs of ref 8 fixed that do not change real programs' graphs: the current
+  character node is read (sitting blocks walking, standup works); find on a far target walks;
+  "already grabbed" also tests the hands; putobjback fails honestly; putoff does not crash; watch
+  inside a closed thing fails; lookat_short/long fail as unsupported; steps that VirtualHome lets
+  succeed with a message (plugout while on) succeed silently. VH_FIXES (CARRY_TO_NEW_ROOM,
+  STANDUP_LEAVES_SEAT, PLACEMENT_CHECKS) are the graph-changing fixes, on request.
 * `mldt` (what the paper's Unity runs imply, ref 2.12), only walk/find/open/close/grab/putin/putback/
-  switchon, `find` = walk:
+  switchon, `find` = walk, with VH_FIXES:
   - walk/find: the target must not be inside a closed container (Unity's check_env_bug);
   - grab needs no closeness: Unity walks to the object itself, so grab applies walk(object)'s effects
     and then VirtualHome's grab effects; it still needs GRABBABLE, not held, not inside a closed
     container, and a free hand;
   - putin needs a CAN_OPEN target that is OPEN; putback needs a SURFACES target or a sink; neither
-    puts an object in or on itself;
+    puts an object in or on itself or on a held object;
   - open/close/putin/putback/switchon need closeness as in VirtualHome; opening a switched-on
-    appliance fails (`is still on`), as in VirtualHome, and `sim.oracle` never depends on it.
+    appliance fails (`is still on`), as in VirtualHome.
+  - UNITY (not yet a default, see docs/protocol-fidelity.md) relaxes five of these as the paper's
+    successful plans require: grabs from a container the agent opened once; lookup by id alone;
+    opening a switched-on appliance; a repeated open/close/switch-on is a no-op; open/close/switchon
+    from anywhere in the appliance's room.
 """
 from __future__ import annotations
 

@@ -15,14 +15,17 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   - `mldt` (default): what the paper's numbers mean, VirtualHome's rules with the relaxations the
     paper's Unity runs imply; only the 7 MLDT actions (+ `find` = walk); any failed step ends the plan
     as not executable;
-  - `vh`: VirtualHome's evolving-graph rules (EAI fork) with the known bugs fixed and the whole
-    vocabulary; failures typed as the Embodied Agent Interface does: an `additional_step` failure is
-    skipped and execution goes on, every other failure is fatal.
+  - `vh`: VirtualHome's evolving-graph rules (EAI fork), its final graphs, with the known bugs fixed
+    that do not change them, and the whole vocabulary; failures typed as the Embodied Agent Interface
+    does: an `additional_step` failure is skipped and execution goes on, every other failure is fatal.
+  - `options` (rules.OPTIONS) overrides a rule set's DEFAULT_OPTIONS: VH_FIXES, UNITY
+    (docs/protocol-fidelity.md).
   The goal is checked before the first step and after every successful step; with `stop_at_goal` the
   run stops as soon as it holds (the paper's protocol), so later lines never run. The scene is never
   mutated: execution works on a copy-on-write `rules.State`.
 * Error types: `parse`, `unknown_action`, `unknown_object` (unknown id, or a name that does not match
-  the id's class: `[grab] <apple> (12)` where 12 is a plate), `affordance`, `missing_step`,
+  the id's class: `[grab] <apple> (12)` where 12 is a plate; under UNITY only noted in
+  `name_mismatches`), `affordance`, `missing_step`,
   `wrong_order` (a missing precondition that held in some earlier state, the initial one included),
   `additional_step`. Messages are VirtualHome's, with its ` when executing "[GRAB] <tea> (2000) [2]"`
   suffix (k = 1-based plan line).
@@ -37,9 +40,9 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   object: `walk <room>; grab` or `walk <c>; open; grab; close`, then `walk <t>; putback` or `walk <t>;
   open; putin; close`; `switchon` last in its group), planned group by group (target ids in
   first-appearance order, mldt.py's goal-level rule) on one evolving state and verified by executing
-  it under `mldt` rules. Instances: never one already at its target; those not in a container first
+  it under `mldt` rules with ORACLE_OPTIONS (no UNITY). Instances: never one already at its target; those not in a container first
   (4/6 steps instead of 6/8), then those not inside a switchable appliance, then by id. Opening a
-  switched-on appliance fails under `mldt` (as in VirtualHome), and the oracle never does it: when a
+  switched-on appliance fails under ORACLE_OPTIONS (as in VirtualHome), and the oracle never does it: when a
   group must take an object out of an appliance an earlier group switches on, other group orders are
   tried, and as a last resort those switch-ons move to the end of the plan. `subgoal_plans_compose`
   says whether per-subgoal oracle plans, each planned alone, concatenate to a success (false exactly
