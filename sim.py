@@ -40,13 +40,13 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   object: `walk <room>; grab` or `walk <c>; open; grab; close`, then `walk <t>; putback` or `walk <t>;
   open; putin; close`; `switchon` last in its group), planned group by group (target ids in
   first-appearance order, mldt.py's goal-level rule) on one evolving state and verified by executing
-  it under `mldt` rules with ORACLE_OPTIONS (no UNITY). Instances: never one already at its target; those not in a container first
-  (4/6 steps instead of 6/8), then those not inside a switchable appliance, then by id. Opening a
-  switched-on appliance fails under ORACLE_OPTIONS (as in VirtualHome), and the oracle never does it: when a
-  group must take an object out of an appliance an earlier group switches on, other group orders are
-  tried, and as a last resort those switch-ons move to the end of the plan. `subgoal_plans_compose`
-  says whether per-subgoal oracle plans, each planned alone, concatenate to a success (false exactly
-  in that case). `min_steps` is the paper's complexity formula (mldt-protocol 7.5); the oracle plan
+  it under `mldt` rules with ORACLE_OPTIONS (no UNITY). Instances: never one already at its target;
+  those not in a container first (4/6 steps instead of 6/8), then those not inside a switchable
+  appliance, then by id. Opening a switched-on appliance fails under ORACLE_OPTIONS (as in
+  VirtualHome), and the oracle never does it: when a group must take an object out of an appliance
+  an earlier group switches on, other group orders are tried, and as a last resort those switch-ons
+  move to the end of the plan. `subgoal_plans_compose` says whether per-subgoal oracle plans, each
+  planned alone, concatenate to a success under ORACLE_OPTIONS (false exactly in that case). `min_steps` is the paper's complexity formula (mldt-protocol 7.5); the oracle plan
   has that length whenever the formula's assumptions hold (containers start closed, no instance at its
   target or inside a switchable appliance, every switched-on target also receives an object).
 
