@@ -112,3 +112,13 @@ def test_differential_defect_11_vh_matches_virtualhome(peers):
         assert _differences(task.scene, DEFECT_11, peer) is None
         for put in ("[putback] <plate> (80) <plate> (80)", "[putin] <plate> (80) <plate> (80)"):
             assert _differences(task.scene, DEFECT_11[:4] + [put], peer) is None
+
+
+def test_a_wheel_with_the_wrong_checksum_is_refused_and_not_an_offline_skip(tmp_path, monkeypatch):
+    monkeypatch.setattr(vh_peers, "CACHE", tmp_path)
+    with pytest.raises(vh_peers.PeerError, match="make peers") as missing:
+        vh_peers.wheel("vh")
+    (tmp_path / vh_peers.WHEELS["vh"][1]).write_bytes(b"not the wheel")
+    with pytest.raises(vh_peers.PeerError, match="wrong sha256") as wrong:
+        vh_peers.wheel("vh")
+    assert not missing.value.unreachable and not wrong.value.unreachable
