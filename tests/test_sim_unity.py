@@ -115,3 +115,23 @@ def test_defect_11_nothing_on_or_in_itself():
         assert run(plan, UNITY).error_type == "affordance"
         assert sim.execute(SCENE, plan, rules="vh", options=sim.VH_FIXES).error_type == "affordance"
         assert sim.execute(SCENE, plan, rules="vh").executable          # VirtualHome lets it through
+
+
+def test_with_unity_as_the_default_the_reference_answers_and_oracle_plans_still_succeed(monkeypatch):
+    """What the flip of DEFAULT_OPTIONS["mldt"] must keep: the demos (rendered from the reference
+    answers of the training split) and the reference answers of the test sets reach their goals with
+    the same calls, and the oracle's plans are the same plans."""
+    import llm
+    import mldt
+    tasks = datagen.load_tasks("train", "train")[:10] + [
+        t for d in datagen.DATASETS for t in datagen.load_tasks(d)[:10]]
+    before = {t.task_id: sim.oracle_plan(t.scene, t.goal) for t in tasks}
+    monkeypatch.setitem(sim.DEFAULT_OPTIONS, "mldt", UNITY)
+    for task in tasks:
+        assert sim.oracle_plan(task.scene, task.goal) == before[task.task_id]
+        assert sim.execute(task.scene, before[task.task_id], task.goal).success
+        for method in ("embodied", "react", "mldt", "mldt-goal", "mldt-task"):
+            references = mldt.reference_outputs(task, method)
+            result = mldt.make_planner(method).plan(task, llm.ScriptedBackend({p: a for _, p, a in references}))
+            assert result.calls == len(references), (task.task_id, method)
+            assert sim.execute(task.scene, result.plan, task.goal).success, (task.task_id, method)
