@@ -346,6 +346,7 @@ def run_task(task, planner, backend, rules: str = "mldt") -> dict:
         steps_run=execution.steps_run, failed_step=execution.failed_step,
         error_type=execution.error_type, message=execution.message, gcr=execution.gcr,
         unmet=list(execution.unmet), skipped=[list(s) for s in getattr(execution, "skipped", [])],
+        name_mismatches=[list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
         goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
         exec_seconds=time.perf_counter() - exec_started)
     record["seconds"] = time.perf_counter() - started
@@ -535,6 +536,7 @@ def metrics(records: Sequence[dict]) -> dict:
             "errors": dict(sorted(errors.items())),
             "runaway": sum(any(o.get("finish_reason") == "length" for o in r.get("outputs", [])) for r in records),
             "loops": sum(any(o.get("finish_reason") == "loop" for o in r.get("outputs", [])) for r in records),
+            "name_mismatches": sum(bool(r.get("name_mismatches")) for r in records),
             "empty_plans": sum(bool(r["executable"]) and r.get("plan") == [] for r in records),
             "calls": mean("calls"), "tokens_in": mean("tokens_in"), "tokens_out": mean("tokens_out"),
             "seconds": mean("seconds"), "llm_seconds": mean("llm_seconds"),
