@@ -12,8 +12,7 @@ import os
 import select
 import sys
 
-# evaluate.py also registers `report` and `reproduce` (from reproduce.py).
-COMMAND_MODULES = ["datagen", "mldt", "llm", "evaluate", "shards", "corpus", "tune", "grade"]
+COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "llm", "evaluate", "shards", "reproduce", "corpus", "tune", "grade"]
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -748,13 +748,6 @@ def register(subparsers) -> None:
     stats = subparsers.add_parser("stats",
                                   help="Table 1 of the shipped test sets beside the paper's")
     stats.set_defaults(run=_cmd_stats)
-    lid = subparsers.add_parser("import-lid", help="convert a LID/MLDT test pickle to the kit's "
-                                                   "task format (restricted unpickler)")
-    lid.add_argument("pickle", type=Path, metavar="FILE.p")
-    lid.add_argument("--out", type=Path, help="output .jsonl (default: beside FILE.p)")
-    lid.add_argument("--env-id", default="1", help="keep tasks of this apartment only, as the "
-                     "paper does (default 1; 'all' keeps every task)")
-    lid.set_defaults(run=_cmd_import_lid)
 
 
 def _cmd_data(args) -> int:
@@ -787,13 +780,3 @@ def _cmd_stats(args) -> int:
         return 2
     return 0
 
-
-def _cmd_import_lid(args) -> int:
-    import lidpickle
-    try:
-        count, out = lidpickle.import_file(args.pickle, args.out, args.env_id)
-    except lidpickle.LidPickleError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    print(f"wrote {count} tasks to {out}")
-    return 0

@@ -20,7 +20,7 @@ error breakdown, SR by min-step bins, and mean LLM calls, tokens and seconds per
 A `PromptTooLong` from the backend has no counterpart in the paper: the task is recorded as not
 executable and unsuccessful with error type `prompt_too_long` and an empty plan, and the run goes on.
 
-Commands (`register`): `mldt eval`, and reproduce.py's `mldt report` and `mldt reproduce`.
+Commands (`register`): `mldt eval`.
 """
 from __future__ import annotations
 
@@ -36,6 +36,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
 import fetch
+import plugins
 from fetch import write_atomic
 
 ROOT = Path(__file__).resolve().parent
@@ -677,7 +678,7 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
                      planner=None, stop_when_decided: bool = False,
                      shard: tuple[int, int] | None = None) -> list[dict]:
     """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
-    the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`.
+    the given one, e.g. a plugin from `plugins.load_planner`) and run it (resumable) into `run_dir`.
     `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
     decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
     `shard` (I, N): only that part of the tasks (`shard_tasks`; shards.py merges the parts)."""
@@ -695,8 +696,7 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
         options = {"stop_when_decided": rules} if stop_when_decided and method != "oracle" else {}
         planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
     else:
-        import grade
-        settings["plugin"] = grade.plugin_identity(planner)   # changed student code: resume refused
+        settings["plugin"] = plugins.plugin_identity(planner)   # changed student code: resume refused
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
                label=f"{dataset}/{method}")
@@ -741,9 +741,6 @@ def register(subparsers) -> None:
                         "change the answers are recorded in the run's manifest, so a run made without them "
                         "refuses them")
     p.set_defaults(run=cmd_eval)
-    import reproduce
-    reproduce.register_report(subparsers)
-    reproduce.register(subparsers)
 
 
 def cmd_eval(args) -> int:
@@ -756,10 +753,9 @@ def cmd_eval(args) -> int:
     datasets = DATASETS if args.dataset == "all" else (args.dataset,)
     planner = None
     if args.planner:
-        import grade
         try:
-            planner = grade.load_planner(args.planner)
-        except grade.PlannerLoadError as err:
+            planner = plugins.load_planner(args.planner)
+        except plugins.PlannerLoadError as err:
             print(f"error: {err}", file=sys.stderr)
             return 2
         args.method = f"plugin-{planner.name}"

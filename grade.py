@@ -18,29 +18,32 @@ line number and the rest of the file is still graded. A task with no usable line
 (error type `missing` or `invalid`: not executable, unsuccessful, no goal credit), unlike an empty
 plan, which the paper counts as executable.
 
-`load_planner(spec)` is different on purpose: it imports a student's planner (FILE.py:Class or
+`plugins.load_planner(spec)` (plugins.py) is different on purpose: it imports a student's planner (FILE.py:Class or
 module:Class) and so runs that code with the user's rights.
 """
 from __future__ import annotations
 
 import csv
 import difflib
-import hashlib
 import html
-import importlib
-import importlib.util
 import io
 import json
 import math
 import os
-import re
 import sys
-import traceback
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Sequence
 
+import datagen
+import evaluate
+import mldt
+import pages
+import prompts
+import sim
 from fetch import write_atomic
+from llm import ScriptedBackend
+from pages import md, visible
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
 
 
@@ -53,10 +56,6 @@ SINGLE_CALL = ("embodied", "react")
 
 class GradeError(Exception):
     """Grading cannot start (no such file or dataset, bad option); the message says what to do."""
-
-
-class PlannerLoadError(Exception):
-    """A planner plugin could not be loaded; the message names the file, module or attribute."""
 
 
 # ----------------------------------------------------------------------------- grading
@@ -82,7 +81,6 @@ def plan_from_output(parts: Sequence[str], method: str,
     `# key object location:` for goal-level formats, `# task:` for action-level ones). A single string
     is one answer for embodied/react; for mldt-task, mldt and mldt-goal it is the answers of all calls
     concatenated, and those marker lines separate the answers."""
-    import prompts
     marker = prompts.GOAL_MARKER if OUTPUT_FORMATS[method] == "goal" else prompts.ACTION_MARKER
     if is_list or method in SINGLE_CALL:
         answers = [part.strip() for part in parts]
@@ -123,7 +121,6 @@ def _record(task, status: str, line: int | None, kind: str | None, plan: list[st
 def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
                 limits: Limits = LIMITS) -> dict:
     """Execute one submission line on its task; the task's record."""
-    import sim
     kind = "plan" if entry.plan is not None else "output"
     cut = 0
     if entry.plan is not None:
@@ -190,7 +187,6 @@ def _finite(value: Any) -> Any:
 def summary_row(records: Sequence[dict]) -> dict:
     """SR, Exe and GCR (evaluate.py's definitions, percent) plus how many tasks were graded,
     missing or invalid, and tasks per error type."""
-    import evaluate
     m = evaluate.metrics(records)
     row = {k: _finite(m[k]) for k in ("n", "success", "executable", "sr", "exe", "gcr", "gcr_mean")}
     row["errors"] = m["errors"]
@@ -200,7 +196,6 @@ def summary_row(records: Sequence[dict]) -> dict:
 
 
 def summarize(records: Sequence[dict]) -> dict:
-    import evaluate
     datasets = list(dict.fromkeys(r["dataset"] for r in records))
     bins = []
     edges = evaluate.MIN_STEP_BINS
@@ -244,23 +239,6 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
 
 
 # ----------------------------------------------------------------------------- rendering
-
-_CONTROL = re.compile(r"[\x00-\x08\x0b-\x1f\x7f-\x9f\u061c\u200b-\u200f\u2028-\u202e\u2066-\u2069\ufeff]")
-
-
-def _visible(text: Any, limit: int | None = 300) -> str:
-    """Untrusted text made inert for a terminal or a page: control and bidi characters shown as
-    escapes, line breaks as spaces, cut to `limit` characters (None: not cut)."""
-    text = str(text).replace("\r\n", " ").replace("\n", " ").replace("\t", " ")
-    text = _CONTROL.sub(lambda m: f"\\u{ord(m.group()):04x}", text)
-    return text if limit is None or len(text) <= limit else text[:limit - 1] + "…"
-
-
-def md(text: Any, limit: int = 300) -> str:
-    """Untrusted text for a Markdown table cell: HTML and Markdown syntax escaped."""
-    text = html.escape(_visible(text, limit), quote=False)
-    return re.sub(r"([\\`*_\[\]|#!~])", r"\\\1", text)
-
 
 def _pct(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
@@ -371,7 +349,7 @@ def leaderboard_markdown(rows: Sequence[dict], title: str) -> str:
 
 def leaderboard_csv(rows: Sequence[dict]) -> str:
     def safe(text: str) -> str:      # a spreadsheet would run a cell starting like a formula
-        text = _visible(text, 200)
+        text = visible(text, 200)
         return "'" + text if text[:1] in ("=", "+", "-", "@") else text
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
@@ -381,32 +359,23 @@ def leaderboard_csv(rows: Sequence[dict]) -> str:
     return buffer.getvalue()
 
 
-def _page(title: str, body: str) -> str:
-    """A self-contained HTML page in the style of the kit's report (report.py's CSS)."""
-    import report
-    esc = html.escape(title)
-    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8">\n<title>{esc}</title>\n'
-            f"<style>{report.CSS}</style></head><body>\n<h1>{esc}</h1>\n{body}\n</body></html>\n")
-
-
 def leaderboard_html(rows: Sequence[dict], title: str) -> str:
     cols = LEADERBOARD_COLUMNS[:-1]
     head = "".join(f"<th>{html.escape(_HEADINGS.get(c, c))}</th>" for c in cols)
     numeric = ' class="n"'
     body = "".join("<tr>" + "".join(
-        f"<td{'' if c == 'submission' else numeric}>{html.escape(_visible(_cell(r, c), 120))}</td>"
+        f"<td{'' if c == 'submission' else numeric}>{html.escape(visible(_cell(r, c), 120))}</td>"
         for c in cols) + "</tr>\n" for r in rows)
     note = ('<p class="note">Ranked by SR, then Exe (ties share a rank). SR: tasks whose goal was reached; '
             "Exe: tasks whose plan ran without a failing step (an empty plan counts); GCR: goal "
             "conditions met over all goal conditions. Missing and invalid tasks count as failed.</p>")
-    return _page(title, f"{note}\n<table>\n<tr>{head}</tr>\n{body}</table>")
+    return pages.html_page(title, f"{note}\n<table>\n<tr>{head}</tr>\n{body}</table>")
 
 
 # ----------------------------------------------------------------------------- files and datasets
 
 def load_dataset(spec: str, split: str = "test") -> list:
     """Tasks of one dataset, a comma-separated list of them, or `all` (the four test sets)."""
-    import datagen
     names = list(datagen.DATASETS) if spec == "all" else list(dict.fromkeys(n.strip() for n in spec.split(",")
                                                                                if n.strip()))
     unknown = [n for n in names if n not in datagen.DATASETS]
@@ -468,7 +437,7 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
         except GradeError:
             raise
         except Exception as err:                # nor one that trips a bug of the kit's
-            unreadable.append(f"grading {path.name!r} failed: {type(err).__name__}: {_visible(err, 200)} "
+            unreadable.append(f"grading {path.name!r} failed: {type(err).__name__}: {visible(err, 200)} "
                               f"(a bug in the kit: please report it with the file)")
             continue
         write_atomic(out / f"{path.stem}.grade.json", render_json(report))
@@ -491,9 +460,6 @@ def export_tasks(tasks: Sequence, method: str, demos: int = 0) -> list[dict]:
     For mldt and mldt-goal only the task-level prompts are known ahead; the action-level prompt of
     each subtask is `action_prompt` with `{subtask}` replaced (demos would depend on the subtask, so
     those two methods export with demos=0 only)."""
-    import mldt
-    import prompts
-    from llm import ScriptedBackend
     if method not in OUTPUT_FORMATS:
         raise GradeError(f"unknown --method {method!r}; choose one of {', '.join(OUTPUT_FORMATS)}")
     if demos < 0:
@@ -519,89 +485,6 @@ def export_tasks(tasks: Sequence, method: str, demos: int = 0) -> list[dict]:
 
 def export_jsonl(rows: Sequence[dict]) -> str:
     return "".join(json.dumps(row, sort_keys=True, ensure_ascii=False) + "\n" for row in rows)
-
-
-# ----------------------------------------------------------------------------- planner plugins
-
-def _import_file(path: Path):
-    if not path.is_file():
-        raise PlannerLoadError(f"planner file not found: {path}")
-    name = "mldt_planner_" + re.sub(r"\W", "_", path.stem)
-    spec = importlib.util.spec_from_file_location(name, path)
-    if spec is None or spec.loader is None:
-        raise PlannerLoadError(f"cannot import {path} as Python (is it a .py file?)")
-    module = importlib.util.module_from_spec(spec)
-    folder = str(path.resolve().parent)
-    if folder not in sys.path:
-        sys.path.append(folder)          # the student's helper modules, never ahead of the kit's
-    sys.modules[name] = module
-    try:
-        spec.loader.exec_module(module)
-    except SyntaxError as err:
-        del sys.modules[name]
-        raise PlannerLoadError(f"{path}:{err.lineno}: syntax error: {err.msg}") from err
-    except Exception as err:
-        del sys.modules[name]
-        where = traceback.extract_tb(err.__traceback__)[-1]
-        raise PlannerLoadError(f"importing {path} failed: {type(err).__name__}: {err} "
-                               f"(at {where.filename}:{where.lineno})") from err
-    return module
-
-
-def _import_module(name: str):
-    if os.getcwd() not in sys.path:
-        sys.path.append(os.getcwd())
-    try:
-        return importlib.import_module(name)
-    except ModuleNotFoundError as err:
-        if err.name and name.startswith(err.name):
-            raise PlannerLoadError(f"no module named {name!r}: install it, run from the folder that "
-                                   f"holds it, or give FILE.py:Class") from err
-        raise PlannerLoadError(f"importing module {name!r} failed: {err}") from err
-    except Exception as err:
-        raise PlannerLoadError(f"importing module {name!r} failed: {type(err).__name__}: {err}") from err
-
-
-def load_planner(spec: str):
-    """The planner named by `spec`: `path/to/file.py:Class` or `package.module:Class`.
-
-    This IMPORTS AND RUNS the named code with the user's rights (unlike grading a submission, which
-    only reads data). A class is instantiated with no arguments; an object (a module-level instance)
-    is used as it is. The result must have a `name` string and a `plan(task, backend)` method."""
-    source, sep, attr = spec.rpartition(":")
-    if not sep or not source or not attr:
-        raise PlannerLoadError(f"planner {spec!r}: expected FILE.py:Class or module:Class")
-    is_file = source.endswith(".py") or "/" in source or os.sep in source
-    module = _import_file(Path(source)) if is_file else _import_module(source)
-    obj: Any = module
-    for part in attr.split("."):
-        if not hasattr(obj, part):
-            classes = sorted(k for k, v in vars(module).items()
-                             if isinstance(v, type) and v.__module__ == module.__name__)
-            raise PlannerLoadError(f"{source} has no {attr!r}; it defines: {', '.join(classes) or 'no classes'}")
-        obj = getattr(obj, part)
-    if isinstance(obj, type):
-        try:
-            obj = obj()
-        except Exception as err:
-            raise PlannerLoadError(f"could not create {attr}() from {source}: {type(err).__name__}: {err} "
-                                   f"(a planner class must be constructible with no arguments)") from err
-    name = getattr(obj, "name", None)
-    if not isinstance(name, str) or not name.strip():
-        raise PlannerLoadError(f"{spec}: the planner lacks a `name` (a non-empty string attribute)")
-    if not callable(getattr(obj, "plan", None)):
-        raise PlannerLoadError(f"{spec}: the planner lacks a `plan(task, backend)` method")
-    return obj
-
-
-def plugin_identity(planner) -> dict:
-    """What a run's manifest should record of a plugin planner: its name, class and the sha256 of
-    its source file (so that resuming a run with changed student code can be refused)."""
-    cls = type(planner)
-    path = getattr(sys.modules.get(cls.__module__), "__file__", None)
-    digest = hashlib.sha256(Path(path).read_bytes()).hexdigest() if path and Path(path).is_file() else None
-    return {"name": planner.name, "class": cls.__qualname__, "source": Path(path).name if path else None,
-            "source_sha256": digest}
 
 
 # ----------------------------------------------------------------------------- command line

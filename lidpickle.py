@@ -21,6 +21,7 @@ from __future__ import annotations
 import io
 import json
 import pickle
+import sys
 from pathlib import Path
 
 import datagen
@@ -138,3 +139,23 @@ def import_file(path: Path, out: Path | None = None, env_id: str = "1") -> tuple
         raise LidPickleError(f"the tasks cannot be written as JSON ({err})") from None
     write_atomic(out, text)
     return len(records), out
+
+
+def register(subparsers) -> None:
+    lid = subparsers.add_parser("import-lid", help="convert a LID/MLDT test pickle to the kit's "
+                                                   "task format (restricted unpickler)")
+    lid.add_argument("pickle", type=Path, metavar="FILE.p")
+    lid.add_argument("--out", type=Path, help="output .jsonl (default: beside FILE.p)")
+    lid.add_argument("--env-id", default="1", help="keep tasks of this apartment only, as the "
+                     "paper does (default 1; 'all' keeps every task)")
+    lid.set_defaults(run=_cmd_import_lid)
+
+
+def _cmd_import_lid(args) -> int:
+    try:
+        count, out = import_file(args.pickle, args.out, args.env_id)
+    except LidPickleError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"wrote {count} tasks to {out}")
+    return 0

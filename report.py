@@ -21,7 +21,9 @@ from pathlib import Path
 from typing import Sequence
 
 import evaluate
+import pages
 from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
+from pages import visible
 
 REPORT_DIR = evaluate.ROOT / "results" / "report"
 PAPER_FILE = evaluate.ROOT / "data" / "paper.json"
@@ -224,9 +226,8 @@ def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 
 def markdown_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     """A Markdown table; line breaks, control and bidirectional characters in a cell (a plugin
-    planner's name, say) shown as grade.md shows them, so that no cell breaks or reorders a row."""
-    import grade
-    cell = lambda s: grade._visible(s, None).replace("|", "\\|")
+    planner's name, say) shown as pages.visible shows them, so that no cell breaks or reorders a row."""
+    cell = lambda s: visible(s, None).replace("|", "\\|")
     lines = ["| " + " | ".join(map(cell, header)) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(map(cell, row)) + " |" for row in rows]
     return "\n".join(lines) + "\n"
@@ -396,12 +397,6 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
     return header, rows
 
 
-CSS = """body{font-family:sans-serif;margin:2em;max-width:1200px;color:#222}
-table{border-collapse:collapse;margin:0.5em 0 1.5em;font-size:13px}
-th,td{border:1px solid #bbb;padding:3px 7px;text-align:left}th{background:#eef}
-.note{color:#555;font-size:13px;max-width:900px}figure{margin:1em 0}figcaption{font-size:13px;color:#444}"""
-
-
 def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike = REPORT_DIR,
                  tasks_by_dataset: dict | None = None, paper: dict | None = None,
                  spot_check: dict | None = None) -> Path:
@@ -468,13 +463,6 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
     return path
 
 
-def html_page(title: str, body: str) -> str:
-    """A self-contained HTML page in the report's style (inline CSS, no external resources)."""
-    return (f'<!DOCTYPE html>\n<html lang="en"><head><meta charset="utf-8"><title>{html.escape(title)}'
-            f"</title>\n<style>{CSS}</style></head>\n<body>\n<h1>{html.escape(title)}</h1>\n{body}\n"
-            f"</body></html>\n")
-
-
 def _finite(value):
     """JSON has no NaN: undefined rates (no tasks) become null."""
     if isinstance(value, dict):
@@ -499,7 +487,7 @@ def render_html(tables, figures, runs, paper: dict, spot_check: dict | None) -> 
             svg, caption = figure_by_name[fig]
             parts.append(f'<figure id="{fig}">{svg}<figcaption>{esc(caption)}</figcaption></figure>')
     parts += ['<h2 id="runs">Runs (manifest summaries)</h2>', html_table(*runs)]
-    return html_page("MLDT kit report", "\n".join(parts))
+    return pages.html_page("MLDT kit report", "\n".join(parts))
 
 
 def spot_check_line(check: dict) -> str:

@@ -370,17 +370,13 @@ def tasks_for_table1() -> dict:
     return {d: datagen.load_tasks(d, "test") for d in DATASETS}
 
 
-def register_report(subparsers) -> None:
-    """`mldt report` (registered by evaluate.register)."""
+def register(subparsers) -> None:
+    """`mldt report` and `mldt reproduce`."""
     p = subparsers.add_parser("report", help="tables, SVG figures and report.html from run directories")
     p.add_argument("--runs", type=Path, nargs="+", default=[RUNS_DIR],
                    help="run directories or folders holding them (default results/runs)")
     p.add_argument("--out", type=Path, default=None, help="output folder (default results/report)")
     p.set_defaults(run=cmd_report)
-
-
-def register(subparsers) -> None:
-    """`mldt reproduce`."""
     p = subparsers.add_parser("reproduce", help="rebuild the paper's tables from the shipped transcripts "
                               "and spot-check them live (the main job)")
     p.add_argument("--live", action="store_true", help="rerun everything live (hours; resumable)")

@@ -1,7 +1,6 @@
 """The shipped data: apartments, the four test sets, the training split, Table 1, the LID import."""
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import os
@@ -12,6 +11,7 @@ from pathlib import Path
 import pytest
 
 import apartments
+import cli
 import datagen
 import lidpickle
 import sim
@@ -25,10 +25,7 @@ def records() -> dict[str, list[dict]]:
 
 
 def run_command(*argv: str) -> int:
-    parser = argparse.ArgumentParser(prog="mldt")
-    datagen.register(parser.add_subparsers())
-    args = parser.parse_args(argv)
-    return args.run(args)
+    return cli.main(list(argv))
 
 
 def class_map(record: dict) -> dict[int, str]:

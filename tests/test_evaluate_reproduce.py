@@ -2,12 +2,12 @@
 and `mldt eval` / `mldt report` work end to end."""
 from __future__ import annotations
 
-import argparse
 import json
 from pathlib import Path
 
 import pytest
 
+import cli
 import evaluate
 import reproduce
 from test_evaluate import TASKS, reference_backend
@@ -82,9 +82,7 @@ def test_a_resumed_live_run_is_not_recomputed(shipped):
 
 
 def parser():
-    p = argparse.ArgumentParser()
-    evaluate.register(p.add_subparsers())
-    return p
+    return cli.build_parser()
 
 
 def test_eval_command_runs_resumes_and_refuses_other_settings(tmp_path, capsys):

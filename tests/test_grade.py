@@ -16,6 +16,8 @@ from pathlib import Path
 import pytest
 
 import grade
+import pages
+import plugins
 import sim
 
 FIXTURES = Path(__file__).parent / "fixtures" / "grade"
@@ -234,8 +236,7 @@ def test_folder_leaderboard(tasks, tmp_path):
     assert table[5][1] == "'=HYPERLINK(1)<b>x.jsonl"      # a spreadsheet will not run it
     page = (out / "leaderboard.html").read_text(encoding="utf-8")
     assert "&lt;b&gt;x.jsonl" in page and "<b>x" not in page
-    import report
-    assert report.CSS in page
+    assert pages.CSS in page
     board = (out / "leaderboard.md").read_text(encoding="utf-8")
     assert "&lt;b&gt;" in board
     rerun, _ = grade.grade_folder(folder, tasks, tmp_path / "again", "embodied", dataset="world")
@@ -259,7 +260,7 @@ def test_a_student_planner_plugin_is_graded_like_a_built_in(tasks, tmp_path):
     plugin.write_text("import mldt\n\nclass Mine:\n    name = 'mine'\n"
                       "    def plan(self, task, backend):\n"
                       "        return mldt.make_planner('oracle').plan(task, backend)\n", encoding="utf-8")
-    planner = grade.load_planner(f"{plugin}:Mine")
+    planner = plugins.load_planner(f"{plugin}:Mine")
     for task in tasks:
         plan = planner.plan(task, None).plan
         rec = grade.grade_entry(task, grade.Entry(1, task.task_id, tuple(plan), None), None)
@@ -269,7 +270,7 @@ def test_a_student_planner_plugin_is_graded_like_a_built_in(tasks, tmp_path):
 def test_the_documented_example_plugin_plans_like_embodied(tasks):
     import mldt
     from llm import ScriptedBackend
-    planner = grade.load_planner(f"{FIXTURES / 'example_planner.py'}:MyPlanner")
+    planner = plugins.load_planner(f"{FIXTURES / 'example_planner.py'}:MyPlanner")
     for task in tasks:
         answers = {prompt: answer for _, prompt, answer in mldt.reference_outputs(task, "embodied")}
         result = planner.plan(task, ScriptedBackend(answers))

@@ -1,4 +1,4 @@
-"""Planner plugins (grade.load_planner): FILE.py:Class and module:Class, with clear errors.
+"""Planner plugins (plugins.load_planner): FILE.py:Class and module:Class, with clear errors.
 
 Unlike a submission, a plugin is code and is run: these tests show both that it runs and that every
 way of getting the spec wrong gives a message naming what is wrong."""
@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from grade import PlannerLoadError, load_planner, plugin_identity
+from plugins import PlannerLoadError, load_planner, plugin_identity
 
 PLANNER = """
 class Planner:
