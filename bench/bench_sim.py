@@ -1,11 +1,12 @@
-"""Executor speed: actions and plans per second executing oracle plans over many generated LID-like
-tasks (mldt rules), the same under vh rules, the real VirtualHome program under vh rules, and the cost
+"""Executor speed: actions and plans per second executing oracle plans over the kit's test tasks
+(mldt rules), the same under vh rules, the real VirtualHome program under vh rules, and the cost
 of loading scenes and of the oracle. Writes results/bench/sim.json (atomically) and prints a summary.
 
     .venv/bin/python bench/bench_sim.py [--tasks 300] [--repeat 10] [--seed 0]
 
 Times are process CPU time (time.process_time), so other work on a shared machine does not distort
-them. The tasks come from tests/test_sim_world.py (LID-like scenes of about 33 nodes and 77 edges).
+them. The tasks are `--tasks` of the 400 test tasks of data/ (all four sets), drawn with `--seed`;
+the VirtualHome program is the fixture in tests/fixtures/virtualhome (a data file, read as such).
 """
 from __future__ import annotations
 
@@ -19,13 +20,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
+import datagen  # noqa: E402
 import fetch  # noqa: E402
 import sim  # noqa: E402
-from test_sim_world import make_goal, make_graph  # noqa: E402
 
-FIXTURES = ROOT.parent / "shared" / "fixtures" / "virtualhome"
+FIXTURES = ROOT / "tests" / "fixtures" / "virtualhome"
 
 
 # CPU time of this process, so that other work on a shared machine does not distort the figures.
@@ -57,9 +57,11 @@ def vh_plan(scene, plan: list[str]) -> list[str]:
 
 
 def bench(tasks: int, repeat: int, seed: int) -> dict:
-    rng = random.Random(seed)
-    graphs = [make_graph(rng) for _ in range(tasks)]
-    goals = [make_goal(rng, g) for g in graphs]
+    pool = [task for dataset in datagen.DATASETS for task in datagen.load_tasks(dataset)]
+    chosen = random.Random(seed).sample(pool, min(tasks, len(pool)))
+    tasks = len(chosen)
+    graphs = [task.scene.to_graph() for task in chosen]
+    goals = [task.goal for task in chosen]
 
     start = clock()
     scenes = [sim.Scene.from_graph(g) for g in graphs]
