@@ -19,7 +19,7 @@ sys.path.insert(0, str(ROOT))
 import grammar  # noqa: E402
 from test_llm import needs_model  # noqa: E402
 
-FIXTURE = ROOT.parent / "shared" / "fixtures" / "virtualhome" / "TrimmedTestScene1_file1003_2.json"
+FIXTURE = ROOT / "tests" / "fixtures" / "virtualhome" / "TrimmedTestScene1_file1003_2.json"
 OBJECTS = [("kitchencabinet", 131), ("plate", 333), ("plate", 336), ("kitchen", 50), ("kitchentable", 123),
            ("wineglass", 336), ("fridge", 149), ("dishwasher", 152)]
 TOKEN = re.compile(r'\s*("(?:\\.|[^"\\])*"|\[(?:\\.|[^\]\\])*\]|[A-Za-z0-9-]+|\{\d*,?\d*\}|[()|?*+])')
@@ -176,10 +176,9 @@ def _cases() -> dict[str, tuple[str, str]]:
         "task": (H_TASK + GOAL_BODY, grammar.task_grammar([("plate", 333), ("plate", 336)], places, [("dishwasher", 152)])),
         "task-silent": (H_TASK + GOAL_BODY, grammar.task_grammar([("plate", 333)], places, comments=False)),
     }
-    if FIXTURE.exists():
-        scene = _fixture_objects()
-        cases["virtualhome-scene"] = (H_ACT + GOAL_BODY, grammar.action_grammar(scene, comments=True))
-        cases["virtualhome-task"] = (H_TASK + GOAL_BODY, grammar.task_grammar(scene, scene, scene))
+    scene = _fixture_objects()
+    cases["virtualhome-scene"] = (H_ACT + GOAL_BODY, grammar.action_grammar(scene, comments=True))
+    cases["virtualhome-task"] = (H_TASK + GOAL_BODY, grammar.task_grammar(scene, scene, scene))
     return cases
 
 
