@@ -23,7 +23,7 @@ import lidpickle
 import llm
 import mldt
 import report
-from test_evaluate import SETTINGS, TASKS, reference_backend
+from conftest import SETTINGS, TASKS, reference_backend
 
 ROOT = Path(__file__).resolve().parent.parent
 STORE = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"

@@ -16,47 +16,9 @@ import evaluate
 import llm
 import mldt
 import sim
+from conftest import SETTINGS, TASKS, reference_backend, tiny_task
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def node(node_id, cls, category, properties=(), states=()):
-    return {"id": node_id, "class_name": cls, "category": category, "properties": list(properties),
-            "states": list(states)}
-
-
-def tiny_task(index: int, dataset: str = "indistribution") -> sim.Task:
-    """A kitchen with a table and a closed fridge and index + 1 milks: even tasks put the milks from
-    the fridge on the table, odd tasks put them from the table into the fridge and close it."""
-    milks = list(range(300, 301 + index))
-    nodes = [node(1, "character", "Characters"), node(10, "kitchen", "Rooms"),
-             node(123, "kitchentable", "Furniture", ["SURFACES"]),
-             node(149, "fridge", "Appliances", ["CAN_OPEN", "CONTAINERS", "HAS_SWITCH"], ["CLOSED", "OFF"])]
-    nodes += [node(m, "milk", "Food", ["GRABBABLE", "DRINKABLE", "POURABLE", "MOVABLE"]) for m in milks]
-    edges = [{"from_id": i, "relation_type": "INSIDE", "to_id": 10} for i in (1, 123, 149)]
-    for m in milks:
-        if index % 2:
-            edges += [{"from_id": m, "relation_type": "INSIDE", "to_id": 10},
-                      {"from_id": m, "relation_type": "ON", "to_id": 123}]
-        else:
-            edges.append({"from_id": m, "relation_type": "INSIDE", "to_id": 149})
-    graph = {"nodes": nodes, "edges": edges}
-    goal = {"on_milk_123": index + 1} if index % 2 == 0 else {"inside_milk_149": index + 1, "closed_149": 1}
-    return sim.Task(task_id=f"t{index:03d}", dataset=dataset, scene=sim.Scene.from_graph(graph), goal=goal,
-                    min_steps=sim.min_steps(graph, goal), meta={})
-
-
-TASKS = [tiny_task(i) for i in range(6)]
-SETTINGS = {"dataset": "indistribution", "method": "embodied", "demos": 0, "rules": "mldt", "limit": None}
-
-
-def reference_backend(tasks, method="embodied", broken=()):
-    """A scripted backend that gives the perfect answer to every call, except for tasks in `broken`."""
-    answers = {}
-    for task in tasks:
-        for _, prompt, answer in mldt.reference_outputs(task, method):
-            answers[prompt] = "" if task.task_id in broken else answer
-    return llm.ScriptedBackend(answers)
 
 
 def test_records_are_sorted_json_lines_with_every_field(tmp_path):
@@ -232,7 +194,7 @@ KILL_SCRIPT = textwrap.dedent("""
     import sys, time
     sys.path[:0] = [{root!r}, {tests!r}]
     import evaluate, llm, mldt
-    from test_evaluate import TASKS, SETTINGS, reference_backend
+    from conftest import TASKS, SETTINGS, reference_backend
     reference = reference_backend(TASKS)
     calls = []
     def blocks_on_the_third_task(prompt):      # Embodied asks once per task

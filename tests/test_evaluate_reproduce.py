@@ -10,8 +10,8 @@ import pytest
 import cli
 import evaluate
 import reproduce
-from test_evaluate import TASKS, reference_backend
-from test_llm import needs_model
+from conftest import TASKS, reference_backend
+from conftest import needs_model
 
 LOAD = {"indistribution": TASKS, "longtasks": TASKS[:3]}
 load = lambda dataset: [t.__class__(t.task_id, dataset, t.scene, t.goal, t.min_steps, t.meta)

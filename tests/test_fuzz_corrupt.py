@@ -19,7 +19,7 @@ import datagen
 import evaluate
 import llm
 import mldt
-from test_evaluate import SETTINGS, TASKS
+from conftest import SETTINGS, TASKS
 
 ROOT = Path(__file__).resolve().parent.parent
 SHIPPED_STORE = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"

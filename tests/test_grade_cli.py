@@ -2,7 +2,6 @@
 walk-through: export the prompts, answer them outside the kit, submit the answers, grade, read the feedback."""
 from __future__ import annotations
 
-import argparse
 import json
 import os
 from pathlib import Path
@@ -10,26 +9,14 @@ from pathlib import Path
 import pytest
 
 import datagen
-import grade
 import mldt
 import sim
-
-
-def mldt_cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="mldt")
-    grade.register(parser.add_subparsers())
-    args = parser.parse_args(argv)
-    return args.run(args)
+from conftest import mldt_cli, write_lines
 
 
 @pytest.fixture(scope="module")
 def tasks() -> list:
     return datagen.load_tasks("indistribution")
-
-
-def write_lines(path: Path, rows) -> Path:
-    path.write_text("".join(json.dumps(r) + "\n" for r in rows), encoding="utf-8")
-    return path
 
 
 def test_grade_prints_json_and_writes_reports(tasks, tmp_path, capsys):

@@ -14,7 +14,7 @@ import datagen
 import grade
 import report
 import sim
-from test_grade_cli import mldt_cli, write_lines
+from conftest import mldt_cli, write_lines
 
 HUGE_ID = "walk('kitchen(id:" + "1" * 5000 + ")')"
 

@@ -17,7 +17,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import grammar  # noqa: E402
-from test_llm import needs_model  # noqa: E402
+from conftest import needs_model  # noqa: E402
 
 FIXTURE = ROOT / "tests" / "fixtures" / "virtualhome" / "TrimmedTestScene1_file1003_2.json"
 OBJECTS = [("kitchencabinet", 131), ("plate", 333), ("plate", 336), ("kitchen", 50), ("kitchentable", 123),

@@ -26,9 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
 import llm  # noqa: E402
+from conftest import MODEL, needs_model  # noqa: E402
 
-MODEL = fetch.MODELS[fetch.DEFAULT_MODEL]
-needs_model = pytest.mark.skipif(fetch.verify(MODEL) is not None, reason="default model missing: run `make model`")
 N_CTX = 2048
 
 PROMPT = textwrap.dedent("""\

@@ -15,7 +15,7 @@ import llm
 import mldt
 import prompts as P
 import sim
-from test_mldt_prompts import apartment
+from conftest import apartment
 
 LLM_METHODS = [m for m in mldt.METHODS if m != "oracle"]
 

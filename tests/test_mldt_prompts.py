@@ -7,54 +7,13 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import prompts as P
-import sim
+from conftest import apartment
 
 H_ACT = ("from actions import walk <obj>, grab <obj>, switchon <obj>, open <obj>, close <obj>, "
          "putin <obj> <obj>, putback <obj> <obj>\n\n")
 H_TASK = "from action import grab <obj> in <obj>, put <obj> in <obj>, put <obj> on <obj>, switch on <obj>\n\n"
 
 # ----------------------------------------------------------------------------- a hand-made apartment
-
-_FURNITURE = {  # id: (class, room, properties, states)
-    123: ("kitchentable", 50, ["SURFACES"], []),
-    143: ("sink", 50, ["RECIPIENT", "CONTAINERS"], []),
-    149: ("fridge", 50, ["CAN_OPEN", "HAS_SWITCH", "CONTAINERS"], ["CLOSED", "OFF"]),
-    150: ("stove", 50, ["SURFACES", "CAN_OPEN", "HAS_SWITCH", "CONTAINERS"], ["CLOSED", "OFF"]),
-    152: ("dishwasher", 50, ["CAN_OPEN", "HAS_SWITCH", "CONTAINERS"], ["CLOSED", "OFF"]),
-    158: ("microwave", 50, ["CAN_OPEN", "HAS_SWITCH", "CONTAINERS"], ["CLOSED", "OFF"]),
-    60: ("kitchencounter", 50, ["SURFACES"], []),
-    190: ("bed", 185, ["SURFACES"], []),
-    270: ("coffeetable", 262, ["SURFACES"], []),
-    222: ("cabinet", 262, ["SURFACES", "CAN_OPEN", "CONTAINERS"], ["CLOSED"]),
-    **{i: ("kitchencabinet", 50, ["SURFACES", "CAN_OPEN", "CONTAINERS"], ["CLOSED"]) for i in range(126, 134)},
-}
-_ROOMS = {50: "kitchen", 185: "bedroom", 262: "livingroom"}
-_SURFACE_OF_ROOM = {50: 60, 185: 190, 262: 270}
-
-
-def apartment(objects: list[tuple[int, str, int]]) -> sim.Scene:
-    """A scene with the paper's fixed furniture ids and `objects` as (id, class, parent): a parent
-    room puts the object on that room's table or counter; a container puts it INSIDE the container
-    and (as raw VirtualHome graphs do) INSIDE its room as well."""
-    nodes = [{"id": i, "class_name": c, "category": "Rooms", "properties": [], "states": []}
-             for i, c in _ROOMS.items()]
-    nodes.append({"id": 1, "class_name": "character", "category": "Characters", "properties": [],
-                  "states": []})
-    edges = [{"from_id": 1, "relation_type": "INSIDE", "to_id": 50}]
-    for i, (cls, room, props, states) in _FURNITURE.items():
-        nodes.append({"id": i, "class_name": cls, "category": "Furniture", "properties": props,
-                      "states": list(states)})
-        edges.append({"from_id": i, "relation_type": "INSIDE", "to_id": room})
-    for i, cls, parent in objects:
-        nodes.append({"id": i, "class_name": cls, "category": "Props",
-                      "properties": ["GRABBABLE", "MOVABLE"], "states": []})
-        if parent in _ROOMS:
-            edges.append({"from_id": i, "relation_type": "INSIDE", "to_id": parent})
-            edges.append({"from_id": i, "relation_type": "ON", "to_id": _SURFACE_OF_ROOM[parent]})
-        else:
-            edges.append({"from_id": i, "relation_type": "INSIDE", "to_id": parent})
-            edges.append({"from_id": i, "relation_type": "INSIDE", "to_id": _FURNITURE[parent][1]})
-    return sim.Scene.from_graph({"nodes": nodes, "edges": edges})
 
 
 # ----------------------------------------------------------------------------- templates and goal text

@@ -15,7 +15,7 @@ import pytest
 import evaluate
 import mldt
 import report
-from test_evaluate import SETTINGS, reference_backend, tiny_task
+from conftest import SETTINGS, reference_backend, tiny_task
 
 FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
 TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "runs")

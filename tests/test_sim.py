@@ -5,7 +5,7 @@ import random
 import pytest
 
 import sim
-from test_sim_world import make_graph, make_goal, small_graph
+from conftest import make_graph, make_goal, small_graph
 
 
 @pytest.fixture

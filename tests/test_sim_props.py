@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 import datagen
 import sim
 from rules import ARITY
-from test_sim_world import make_graph, make_goal
+from conftest import make_graph, make_goal
 
 ACTIONS = sorted(ARITY)
 SETTINGS = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])

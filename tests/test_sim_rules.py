@@ -1,11 +1,11 @@
 """One test per precondition and effect of the reference (virtualhome-semantics.md sections 2 and 9),
-each named by its rule. The scene is tests/test_sim_world.small_graph: the character (3) starts in the
+each named by its rule. The scene is conftest.small_graph: the character (3) starts in the
 livingroom (2); the kitchen (1) has a kitchentable (10), fridge (11, chicken 21 inside), microwave
 (12) and sink (13)."""
 import pytest
 
 import sim
-from test_sim_world import small_graph
+from conftest import small_graph
 
 SCENE = sim.Scene.from_graph(small_graph())
 L = {  # script lines by short name

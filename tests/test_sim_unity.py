@@ -1,10 +1,10 @@
 """The `mldt` rules as lenient as the paper's Unity runs (rules.UNITY, issue 35) and the placement checks
 (issue 32, defect 11), each pinned by a plan of the shape the paper's successful demonstrations have.
-The scene is tests/test_sim_world.small_graph plus a second chicken (40) in the fridge (11)."""
+The scene is conftest.small_graph plus a second chicken (40) in the fridge (11)."""
 import datagen
 import rules
 import sim
-from test_sim_world import small_graph
+from conftest import DEFECT_11, small_graph
 
 OLD = sim.ORACLE_OPTIONS - {rules.PLACEMENT_CHECKS}       # mldt before the relaxations and the checks
 UNITY = sim.ORACLE_OPTIONS | {rules.UNITY}
@@ -86,9 +86,6 @@ def test_5_operate_an_appliance_from_elsewhere_in_its_room():
     assert run(["[walk] <kitchentable> (10)", "[switchon] <microwave> (12)"], UNITY).executable
 
 
-DEFECT_11 = ["[walk] <cabinet> (51)", "[open] <cabinet> (51)", "[walk] <plate> (80)", "[grab] <plate> (80)",
-             "[walk] <plate> (81)", "[grab] <plate> (81)", "[putback] <plate> (81) <plate> (80)",
-             "[putback] <plate> (80) <plate> (81)"]
 
 
 def _on_in(result, ids):

@@ -291,7 +291,7 @@ def _corpus_parts():
 
 
 def _tasks(n):
-    from test_evaluate import tiny_task
+    from conftest import tiny_task
     return [tiny_task(i) for i in range(n)]
 
 

@@ -38,7 +38,7 @@ def base():
 def corpus(tmp_path_factory):
     """The oracle MLDT corpus (task and action levels) of three tiny kitchen tasks, 2 train and 1
     dev, alike enough (milks from the fridge to the table) that a few steps learn them well."""
-    from test_evaluate import tiny_task
+    from conftest import tiny_task
 
     out = tmp_path_factory.mktemp("corpus") / "mldt"
     manifest = corpus_module.build_corpus("mldt", tasks=[tiny_task(i) for i in (0, 2, 4)], out_dir=out,

@@ -106,7 +106,7 @@ def test_differential_oracle_and_random_plans_on_the_kits_scenes(peers, peer):
 
 
 def test_differential_defect_11_vh_matches_virtualhome(peers):
-    from test_sim_unity import DEFECT_11
+    from conftest import DEFECT_11
     task = next(t for t in datagen.load_tasks("indistribution") if t.task_id == "indistribution-0005")
     for peer in ("vh", "eai"):
         assert _differences(task.scene, DEFECT_11, peer) is None
