@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from corpus import TuneError, dump_json
-from fetch import staged_dir, write_atomic
+from kit import staged_dir, write_atomic
 
 # Settings a resume may change: they do not change what is optimized (pass_tokens only how the
 # micro-batches are split for memory), so a run that ran out of memory can go on with a lower cap.

@@ -20,12 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
-import fetch
-from fetch import write_atomic
+from kit import DATA_DIR, LLM_METHODS, sha256_file, write_atomic
 
-ROOT = Path(__file__).resolve().parent
-CORPUS_DIR = ROOT / "data" / "corpus"
-CORPUS_METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task")
+CORPUS_DIR = DATA_DIR / "corpus"
+CORPUS_METHODS = LLM_METHODS
 CORPUS_SCHEMA = 1
 
 
@@ -35,7 +33,6 @@ class TuneError(Exception):
 
 # ----------------------------------------------------------------------------- files
 
-sha256_file = fetch.sha256_of   # one streaming file checksum for the whole kit
 
 
 def dump_json(obj: Any) -> str:

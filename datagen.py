@@ -26,15 +26,13 @@ import sys
 from functools import lru_cache
 from pathlib import Path
 
-from fetch import write_atomic
+from kit import DATA_DIR, DATASETS, write_atomic
 import sim
 from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES,
                         LAYOUT_SEED, ROOMS, SURFACE_CLASSES, TRAINING_LAYOUTS, _layout_index,
                         _layout_json, build_layout, make_node)
 
 GENERATOR_VERSION = "1"
-DATA_DIR = Path(__file__).resolve().parent / "data"
-DATASETS = ("indistribution", "novelscenes", "noveltasks", "longtasks")
 SPLITS = ("test", "pool", "train")
 TEST_SIZE = 100
 POOL_SIZES = {"indistribution": 400, "novelscenes": 400, "noveltasks": 400}

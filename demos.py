@@ -27,9 +27,9 @@ from typing import Iterable, Sequence
 import numpy as np
 from rapidfuzz import fuzz, process
 
-from fetch import write_atomic
+from kit import DATA_DIR, write_atomic
 
-DEMO_DIR = Path(__file__).resolve().parent / "data" / "demos"
+DEMO_DIR = DATA_DIR / "demos"
 POOLS = ("embodied", "react", "task", "task-action", "goal-action", "action")
 TOP_K = 3
 SCORER = "rapidfuzz.fuzz.ratio"

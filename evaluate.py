@@ -24,7 +24,6 @@ Commands (`register`): `mldt eval`.
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -35,13 +34,10 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
-import fetch
 import plugins
-from fetch import write_atomic
+from kit import DATASETS, METHODS, RESULTS_DIR, ROOT, sha256_text, write_atomic
 
-ROOT = Path(__file__).resolve().parent
-RUNS_DIR = ROOT / "results" / "runs"
-DATASETS = ("indistribution", "novelscenes", "noveltasks", "longtasks")
+RUNS_DIR = RESULTS_DIR / "runs"
 RECORD_SCHEMA = 1
 MANIFEST = "manifest.json"
 RECORDS = "records.jsonl"
@@ -63,13 +59,6 @@ class RunError(Exception):
 
 def canonical_json(obj: Any) -> str:
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-
-
-def sha256_text(text: str) -> str:
-    return hashlib.sha256(text.encode("utf-8")).hexdigest()
-
-
-sha256_file = fetch.sha256_of   # one streaming file checksum for the whole kit
 
 
 def task_sha256(task) -> str:
@@ -548,16 +537,23 @@ def bin_label(low: int, high: int | None) -> str:
     return f"{low}+" if high is None else f"{low}-{high - 1}"
 
 
-def sr_by_min_steps(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[dict]:
-    """SR per min-step bin (`edges` are inclusive lower bounds); empty bins are left out."""
-    rows = []
+def min_step_bins(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[tuple[str, int, list[dict]]]:
+    """(label, lower bound, records) per min-step bin (`edges` are inclusive lower bounds), empty
+    bins left out: the one binning of evaluation (Figure 7) and grading."""
+    bins = []
     for i, low in enumerate(edges):
         high = edges[i + 1] if i + 1 < len(edges) else None
         inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
         if inside:
-            rows.append({"bin": bin_label(low, high), "low": low, "n": len(inside),
-                         "sr": percent(sum(bool(r["success"]) for r in inside), len(inside))})
-    return rows
+            bins.append((bin_label(low, high), low, inside))
+    return bins
+
+
+def sr_by_min_steps(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[dict]:
+    """SR per min-step bin; empty bins are left out."""
+    return [{"bin": label, "low": low, "n": len(inside),
+             "sr": percent(sum(bool(r["success"]) for r in inside), len(inside))}
+            for label, low, inside in min_step_bins(records, edges)]
 
 
 def fmt(value: float, digits: int = 2) -> str:
@@ -605,7 +601,6 @@ def prompt_order(tasks: Sequence, planner, backend) -> Callable[[Any], Any]:
 
 # ----------------------------------------------------------------------------- opening the parts
 
-METHOD_NAMES = ("embodied", "react", "mldt", "mldt-goal", "mldt-task", "oracle")
 DEFAULT_MODEL = "smollm2-135m"
 
 
@@ -716,7 +711,7 @@ def register(subparsers) -> None:
                               "one record per task to <run>/records.jsonl (resumable).")
     p.add_argument("--dataset", required=True, choices=DATASETS + ("all",))
     which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--method", choices=METHOD_NAMES)
+    which.add_argument("--method", choices=METHODS)
     which.add_argument("--planner", metavar="FILE.py:Class|module:Class",
                        help="a planner plugin; this IMPORTS AND RUNS that code with your rights "
                             "(see docs/grading.md: run students' code in a throwaway container or account)")

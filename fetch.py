@@ -9,10 +9,7 @@ anything else of the kit is importable.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import hashlib
 import os
-import shutil
 import subprocess
 import sys
 import tempfile
@@ -20,7 +17,8 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent
+from kit import ROOT, sha256_file
+
 # Where model files live; MLDT_MODELS_DIR moves them (e.g. to a shared folder on a lab machine).
 MODELS_DIR = Path(os.environ.get("MLDT_MODELS_DIR") or ROOT / "models")
 
@@ -58,51 +56,6 @@ class FetchError(RuntimeError):
     """A model could not be fetched or verified; the message says what to do."""
 
 
-def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as handle:
-        while block := handle.read(chunk):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def write_atomic(path: str | os.PathLike, data: bytes | str) -> None:
-    """Write `data` (str as UTF-8) through a fsynced temporary file in the same folder and
-    `os.replace`, so a reader sees the old file or the new one, never a partial one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    try:
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    except OSError as err:              # name the file being written, not the temporary one
-        raise OSError(err.errno, err.strerror, str(path)) from None
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data.encode("utf-8") if isinstance(data, str) else data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.chmod(tmp, 0o644)            # mkstemp makes the file private; the kit's files are shared data
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-@contextlib.contextmanager
-def staged_dir(final: Path, prefix: str):
-    """A temporary folder beside `final`, moved into its place (replacing it) when the block ends
-    without an error, and removed otherwise: a half-written folder never takes a good one's place."""
-    final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=prefix, dir=final.parent))
-    try:
-        yield tmp
-        if final.exists():
-            shutil.rmtree(final)
-        os.replace(tmp, final)
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp)
-
-
 def verify(model: ModelFile, path: Path | None = None) -> str | None:
     """Return None if the file at `path` is the model, else a sentence saying what is wrong."""
     path = path or model.path
@@ -111,7 +64,7 @@ def verify(model: ModelFile, path: Path | None = None) -> str | None:
     size = path.stat().st_size
     if size != model.size:
         return f"{path} has {size:,} bytes, expected {model.size:,} (truncated or wrong file)"
-    digest = sha256_of(path)
+    digest = sha256_file(path)
     if digest != model.sha256:
         return f"{path} has sha256 {digest}, expected {model.sha256}"
     return None

@@ -41,7 +41,7 @@ import mldt
 import pages
 import prompts
 import sim
-from fetch import write_atomic
+from kit import write_atomic
 from llm import ScriptedBackend
 from pages import md, visible
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
@@ -197,13 +197,7 @@ def summary_row(records: Sequence[dict]) -> dict:
 
 def summarize(records: Sequence[dict]) -> dict:
     datasets = list(dict.fromkeys(r["dataset"] for r in records))
-    bins = []
-    edges = evaluate.MIN_STEP_BINS
-    for i, low in enumerate(edges):
-        high = edges[i + 1] if i + 1 < len(edges) else None
-        inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
-        if inside:
-            bins.append({"bin": evaluate.bin_label(low, high), **summary_row(inside)})
+    bins = [{"bin": label, **summary_row(inside)} for label, _, inside in evaluate.min_step_bins(records)]
     return {"overall": summary_row(records),
             "by_dataset": {d: summary_row([r for r in records if r["dataset"] == d]) for d in datasets},
             "by_min_steps": bins}

@@ -25,7 +25,7 @@ import sys
 from pathlib import Path
 
 import datagen
-from fetch import write_atomic
+from kit import write_atomic
 import sim
 
 SAFE_GLOBALS = {("builtins", "set"), ("builtins", "frozenset"), ("__builtin__", "set"),

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import fetch
+import kit
 import runaway
 
 DEFAULT_N_CTX = 8192          # SmolLM2's training context; MLDT prompts with demos run 1-3k tokens
@@ -124,7 +125,7 @@ def transcript_key(identity: Mapping, prompt: str, max_tokens: int, stop: Sequen
 
 @functools.lru_cache(maxsize=64)
 def _sha256_cached(path: str, size: int, mtime_ns: int) -> str:
-    return fetch.sha256_of(Path(path))
+    return kit.sha256_file(Path(path))
 
 
 def file_sha256(path: str | os.PathLike) -> str:

@@ -43,11 +43,11 @@ from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping, Sequence
 
 import demos as demo_store
+from kit import METHODS  # noqa: F401  (part of this module's contract)
 import prompts as P
 import sim
 from prompts import parse_actions, parse_subtasks  # noqa: F401  (part of this module's contract)
 
-METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task", "oracle")
 PAPER_MODES = {"embodied": "embodied", "react": "react", "mldt": "multi-layer",
                "mldt-goal": "task-action", "mldt-task": "goal-action"}
 

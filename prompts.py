@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import functools
 import re
-from pathlib import Path
 from typing import Iterable, Sequence
 
-PROMPTS_DIR = Path(__file__).resolve().parent / "prompts"
+from kit import ROOT
+
+PROMPTS_DIR = ROOT / "prompts"
 
 # ----------------------------------------------------------------------------- quirks (reference 10)
 

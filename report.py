@@ -23,10 +23,11 @@ from typing import Sequence
 import evaluate
 import pages
 from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
+from kit import DATA_DIR, RESULTS_DIR, ROOT
 from pages import visible
 
-REPORT_DIR = evaluate.ROOT / "results" / "report"
-PAPER_FILE = evaluate.ROOT / "data" / "paper.json"
+REPORT_DIR = RESULTS_DIR / "report"
+PAPER_FILE = DATA_DIR / "paper.json"
 DATASET_NAMES = {"indistribution": "In-Distribution", "novelscenes": "NovelScenes",
                  "noveltasks": "NovelTasks", "longtasks": "LongTasks"}
 METHOD_ORDER = ("oracle", "embodied", "react", "mldt", "mldt-goal", "mldt-task")
@@ -384,7 +385,7 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
             cell = cells[key][dataset]
             man, backend = cell["manifest"], cell["manifest"]["backend"]
             try:
-                where = str(cell["dir"].resolve().relative_to(evaluate.ROOT))
+                where = str(cell["dir"].resolve().relative_to(ROOT))
             except ValueError:                      # outside the kit: no machine paths in the report
                 where = f"{cell['dir'].parent.name}/{cell['dir'].name}"
             rows.append([key[0], key[1], dataset, str(len(cell["records"])), where,

@@ -36,11 +36,12 @@ from typing import Sequence
 
 import evaluate
 from evaluate import DATASETS, RUNS_DIR, RunError
+from kit import METHODS, ROOT
 
-TRANSCRIPTS_DIR = evaluate.ROOT / "data" / "transcripts"
+TRANSCRIPTS_DIR = ROOT / "data" / "transcripts"
 REPRODUCE_DIR = RUNS_DIR / "reproduce"
 LIVE_DIR = RUNS_DIR / "live"
-ADAPTERS_DIR = evaluate.ROOT / "adapters"
+ADAPTERS_DIR = ROOT / "adapters"
 LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
 TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
 SPOT_METHODS = (("mldt", 3), ("embodied", 3))
@@ -387,7 +388,7 @@ def register(subparsers) -> None:
     p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
                    help="with --live: every row (default), only the oracle and the rows with N=3 demos "
                         "(LIVE_PLAN), or only the fine-tuned rows (the shipped adapters, no demos)")
-    p.add_argument("--methods", nargs="+", choices=evaluate.METHOD_NAMES, metavar="METHOD",
+    p.add_argument("--methods", nargs="+", choices=METHODS, metavar="METHOD",
                    help="with --live: only these methods' rows (e.g. one per core: `--methods react` "
                         "beside `--methods mldt embodied`)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts "
@@ -402,7 +403,7 @@ def register(subparsers) -> None:
 def _shown(path: Path) -> Path:
     """`path` relative to the kit, where it is inside it."""
     try:
-        return path.relative_to(evaluate.ROOT)
+        return path.relative_to(ROOT)
     except ValueError:
         return path
 

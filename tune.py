@@ -36,9 +36,9 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import checkpoints
-from corpus import (CORPUS_DIR, CORPUS_METHODS, ROOT, TuneError, _methods, corpus_checksum, dump_json,
+from corpus import (CORPUS_DIR, CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
-from fetch import staged_dir, write_atomic
+from kit import ROOT, staged_dir, write_atomic
 
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"

@@ -27,6 +27,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
+import kit  # noqa: E402
 import grammar  # noqa: E402
 import llm  # noqa: E402
 
@@ -277,7 +278,7 @@ def main(argv=None) -> int:
     results["decoding_options"] = bench_decoding_options(backend, args.repeats)
     results["machine"]["load_average_end"] = round(os.getloadavg()[0], 2)
     results["seconds"] = round(time.perf_counter() - started, 1)
-    fetch.write_atomic(OUT, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    kit.write_atomic(OUT, json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))
     print(f"wrote {OUT.relative_to(ROOT)}")
     return 0

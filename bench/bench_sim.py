@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
-import fetch  # noqa: E402
+import kit  # noqa: E402
 import sim  # noqa: E402
 
 FIXTURES = ROOT / "tests" / "fixtures" / "virtualhome"
@@ -119,7 +119,7 @@ def main(argv=None) -> int:
     figures["machine"] = platform.machine()
     figures["command"] = "python bench/bench_sim.py " + " ".join(
         f"--{k} {getattr(args, k)}" for k in ("tasks", "repeat", "seed"))
-    fetch.write_atomic(args.out, json.dumps(figures, indent=2, sort_keys=True) + "\n")
+    kit.write_atomic(args.out, json.dumps(figures, indent=2, sort_keys=True) + "\n")
     for rules in ("mldt", "vh"):
         f = figures[rules]
         print(f"{rules:5s} rules: {f['actions_per_s']:,.0f} actions/s, {f['plans_per_s']:,.0f} plans/s "

@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
+import kit  # noqa: E402
 import llm  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "speculative.json"
@@ -122,7 +123,7 @@ def main(argv=None) -> int:
                "plain_seconds_per_token": times[1], "drafting": drafts,
                "speedup": {f"{d['max_ngram']}/{d['draft_tokens']}": times[1] / d["seconds_per_token"]
                            for d in drafts}}
-    fetch.write_atomic(OUT, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    kit.write_atomic(OUT, json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))
     return 0
 

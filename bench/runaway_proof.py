@@ -15,7 +15,6 @@ token cap.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from dataclasses import replace

@@ -9,6 +9,7 @@ import pytest
 
 import cli
 import evaluate
+import kit
 import reproduce
 from conftest import TASKS, reference_backend
 from conftest import needs_model
@@ -246,7 +247,7 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     adapter = adapters / "smollm2-135m-embodied.gguf"
     adapter.write_bytes(b"GGUF first training")
     live = reference_backend(load("indistribution"))
-    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": evaluate.sha256_file(adapter)}
+    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
     for plan, backend in (((("embodied", 0, str(adapter)),), live), ((("embodied", 0),), reference_backend(TASKS))):
         reproduce.live_run(plan=plan, out_root=tmp_path / "live", backend=backend, load=load, progress=False,
                            transcripts=tmp_path / "transcripts")
@@ -276,7 +277,7 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     assert [d.parent.name for d in replayed] == ["embodied-smollm2-135m-n0"] * 2
     # the retrained adapter's run starts afresh where the old one was
-    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": evaluate.sha256_file(adapter)}
+    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
     reproduce.live_run(plan=(("embodied", 0, str(adapter)),), out_root=tmp_path / "live", backend=live,
                        load=load, progress=False, transcripts=tmp_path / "transcripts")
     assert len(reproduce.ship(tmp_path / "live", tmp_path / "transcripts")) == 2

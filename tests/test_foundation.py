@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 import fetch
+import kit
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT = fetch.MODELS[fetch.DEFAULT_MODEL]
@@ -88,5 +89,5 @@ def test_write_atomic_names_the_target_when_its_temporary_file_cannot_be_made(tm
     monkeypatch.setattr(tempfile, "mkstemp", refuse)
     target = tmp_path / "grades" / "alice.grade.md"
     with pytest.raises(PermissionError) as caught:
-        fetch.write_atomic(target, "report")
+        kit.write_atomic(target, "report")
     assert caught.value.filename == str(target) and not target.exists()
