@@ -3,7 +3,10 @@ real headless Chromium renders (not blank)."""
 from __future__ import annotations
 
 import csv
+import html
 import io
+import json
+import re
 import shutil
 import struct
 import subprocess
@@ -18,6 +21,7 @@ import report
 from test_evaluate import SETTINGS, reference_backend, tiny_task
 
 FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
+SVG = "{http://www.w3.org/2000/svg}"
 TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "runs")
 
 
@@ -92,13 +96,14 @@ def test_figures_are_valid_svg_with_axes_legends_and_the_papers_bars(built):
     for name in FIGURES:
         root = ET.fromstring((out / f"{name}.svg").read_text())
         assert root.tag == "{http://www.w3.org/2000/svg}svg", name
-        texts = [t.text for t in root.iter("{http://www.w3.org/2000/svg}text")]
+        texts = [t.text for t in root.iter(SVG + "text")]
         assert "SR (%)" in texts, name
     pooled = (out / "fig_table2.svg").read_text()
-    assert "paper: Llama-13B (fine-tuned)" in pooled and "kit: " in pooled and "url(#fig-table2-h" in pooled
+    assert "paper: Llama-13B" in pooled and "kit N=3" in pooled and "url(#fig-table2-h" in pooled
     fig6 = ET.fromstring((out / "fig6.svg").read_text())
-    bars = [r for r in fig6.iter("{http://www.w3.org/2000/svg}rect") if r.find("{http://www.w3.org/2000/svg}title") is not None]
-    assert len(bars) == 4                            # 2 methods x 2 datasets with runs
+    bars = [r for r in fig6.iter(SVG + "rect") if r.find(SVG + "title") is not None]
+    assert len(bars) == 2                            # Embodied on the 2 datasets with runs
+    assert len([x for x in fig6.iter(SVG + "line") if x.get("class") == "reference"]) == 2     # the oracle
 
 
 def test_the_page_is_self_contained_and_labels_the_papers_numbers(built):
@@ -118,6 +123,102 @@ def test_same_runs_give_the_same_tables(built, tmp_path):
         assert (tmp_path / f"{name}.csv").read_bytes() == (out / f"{name}.csv").read_bytes()
     assert (tmp_path / "fig6.svg").read_bytes() == (out / "fig6.svg").read_bytes()
     assert again.name == "report.html"
+
+
+# ----------------------------------------------------------------------------- figures at a glance
+
+MODEL = "SmolLM2-135M-Instruct.Q4_1.gguf"
+ROWS = (("oracle", None, 0), ("embodied", "smollm2-135m-embodied.gguf", 0), ("embodied", None, 3),
+        ("mldt", "smollm2-135m-mldt.gguf", 0), ("mldt", None, 3), ("mldt-task", None, 3))
+PAPER_TABLE2 = ["paper: Bloom-3B", "paper: Bloom-7B", "paper: ChatGLM-6B", "paper: Llama-7B", "paper: Llama-13B"]
+
+
+@pytest.fixture(scope="module")
+def shipped_like(tmp_path_factory):
+    """Rows laid out as the shipped ones: per method a fine-tuned row (adapter, N=0) and an N=3 row of
+    one model with a long file name, whose full labels differ only after 40 characters; MLDT-task N=3
+    on one set only. The report built from them."""
+    root = tmp_path_factory.mktemp("shipped_like")
+    tasks = {d: [tiny_task(i, d) for i in range(4)] for d in ("indistribution", "longtasks")}
+    dirs = []
+    for method, adapter, demos in ROWS:
+        for dataset, ts in tasks.items():
+            if method == "mldt-task" and dataset == "longtasks":
+                continue
+            backend = None
+            if method != "oracle":
+                backend = reference_backend(ts, method, broken={"t001"} if demos else {"t002", "t003"})
+                backend._identity = {"kind": "scripted", "model": f"models/{MODEL}"} | (
+                    {"adapter": f"adapters/{adapter}", "adapter_sha256": "a" * 64} if adapter else {})
+            dirs.append(root / f"{method}-{adapter or demos}" / dataset)
+            evaluate.run(ts, mldt.make_planner(method), backend, dirs[-1],
+                         SETTINGS | {"dataset": dataset, "method": method, "demos": demos}, progress=False)
+    out = root / "report"
+    return out, report.build_report(dirs, out, tasks_by_dataset=tasks)
+
+
+def svg_of(out, name):
+    return ET.fromstring((out / f"{name}.svg").read_text())
+
+
+def texts_of(root, kind: str) -> list[str]:
+    return [t.text for t in root.iter(SVG + "text") if t.get("class") == kind]
+
+
+def swatches(root) -> dict:
+    """{legend text: its swatch's (colour, fill or dash)}."""
+    found = {}
+    for key in (g for g in root.iter(SVG + "g") if g.get("class") == "key"):
+        mark = next(e for e in key if e.tag in (SVG + "rect", SVG + "line"))
+        found[key.find(SVG + "text").text] = (mark.get("stroke"), mark.get("fill") or mark.get("stroke-dasharray"))
+    return found
+
+
+def test_legends_name_each_row_shortly_and_distinctly(shipped_like):
+    out, _ = shipped_like
+    rows = ["Oracle", "Embodied-ft", "Embodied N=3", "MLDT-ft", "MLDT N=3", "MLDT-task N=3 (4 tasks)"]
+    assert texts_of(svg_of(out, "fig6"), "legend") == rows
+    assert texts_of(svg_of(out, "fig7"), "legend") == rows
+    assert texts_of(svg_of(out, "fig8"), "legend") == ["MLDT-ft", "MLDT N=3", "MLDT-task N=3 (4 tasks)"]
+    pooled = svg_of(out, "fig_table2")
+    assert texts_of(pooled, "legend") == []             # each bar is named under the axis instead
+    assert texts_of(pooled, "bar-label") == (["kit-ft", "kit N=3"] + PAPER_TABLE2) * 3
+    assert texts_of(svg_of(out, "fig_table3"), "bar-label") == ["kit-ft", "kit N=3", "paper: GPT-3.5",
+                                                               "paper: GPT-4"] * 3
+    for name in FIGURES:                                # the model the short labels leave out
+        assert MODEL[:-5] in texts_of(svg_of(out, name), "note")[0], name
+    table2 = (out / "table2.md").read_text()            # the tables keep the full configuration
+    assert f"| mldt | {MODEL[:-5]}, +smollm2-135m-mldt, N=0 |" in table2
+
+
+def test_one_colour_per_method_and_a_shade_per_row(shipped_like):
+    out, _ = shipped_like
+    for name in ("fig6", "fig7"):
+        keys = swatches(svg_of(out, name))
+        colour = {label: stroke for label, (stroke, _) in keys.items()}
+        assert colour["Embodied-ft"] == colour["Embodied N=3"] and colour["MLDT-ft"] == colour["MLDT N=3"]
+        assert keys["Embodied-ft"] != keys["Embodied N=3"] and keys["MLDT-ft"] != keys["MLDT N=3"], name
+        methods = [colour[m] for m in ("Oracle", "Embodied-ft", "MLDT-ft", "MLDT-task N=3 (4 tasks)")]
+        assert len(set(methods)) == 4, name
+    mldt_colour = swatches(svg_of(out, "fig6"))["MLDT-ft"][0]
+    assert swatches(svg_of(out, "fig8"))["MLDT-ft"][0] == mldt_colour
+    bars = [r for r in svg_of(out, "fig_table2").iter(SVG + "rect") if r.find(SVG + "title") is not None]
+    assert {b.get("stroke") for b in bars if b.find(SVG + "title").text.startswith("kit-ft, MLDT")} \
+        == {mldt_colour}
+
+
+def test_figure7_is_lines_over_the_bins_with_each_bins_task_count(shipped_like):
+    out, _ = shipped_like
+    fig7 = svg_of(out, "fig7")
+    assert not [r for r in fig7.iter(SVG + "rect") if r.find(SVG + "title") is not None]      # no bars
+    lines = [p for p in fig7.iter(SVG + "polyline")]
+    assert len([p for p in lines if p.get("class") == "series"]) == 5          # one per row but the oracle
+    oracle = [p.get("points").split() for p in lines if p.get("class") == "reference"]
+    assert len(oracle) == 1 and len({xy.split(",")[1] for xy in oracle[0]}) == 1     # flat: 100 % everywhere
+    texts = [t.text for t in fig7.iter(SVG + "text")]
+    assert texts.index("0-9") < texts.index("10-19") < texts.index("20-29")
+    # min-steps 6, 12, 18, 24 per set (tiny_task 0-3), two sets
+    assert texts_of(fig7, "count") == ["n=2", "n=4", "n=2"]
 
 
 # ----------------------------------------------------------------------------- headless browser
@@ -182,6 +283,43 @@ def test_report_renders_in_headless_chromium(built, tmp_path):
             coloured += max(r, g, b) - min(r, g, b) > 60  # the bars of the figures
     assert dark > 500, "the page rendered without text"
     assert coloured > 200, "the page rendered without coloured bars"
+
+
+FITS = """<script>
+const cut = [];
+let seen = 0;
+for (const figure of document.querySelectorAll("figure")) {
+  const box = figure.querySelector("svg").getBoundingClientRect();
+  for (const text of figure.querySelectorAll("svg text")) {
+    seen += 1;
+    const r = text.getBoundingClientRect();
+    if (r.width === 0 || r.left < box.left || r.right > box.right || r.top < box.top || r.bottom > box.bottom)
+      cut.push(figure.id + ": " + text.textContent);
+  }
+}
+const pre = document.createElement("pre");
+pre.id = "cut";
+pre.textContent = JSON.stringify({seen, cut});
+document.body.append(pre);
+</script>"""
+
+
+@pytest.mark.skipif(chromium() is None, reason="no Chromium here (apt-get install chromium)")
+def test_no_label_of_a_figure_is_cut_off_in_headless_chromium(shipped_like, tmp_path):
+    """Chromium lays the page out; every text of every figure (legends, bar names, notes) lies
+    inside its figure."""
+    _, path = shipped_like
+    page = tmp_path / "report.html"
+    page.write_text(path.read_text().replace("</body>", FITS + "</body>"))
+    dom = subprocess.run([chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                          "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                          f"--user-data-dir={tmp_path / 'profile'}", "--window-size=1300,1600",
+                          "--dump-dom", page.resolve().as_uri()],
+                         check=True, capture_output=True, text=True, timeout=120).stdout
+    found = re.search(r'<pre id="cut">(.*?)</pre>', dom, re.S)
+    assert found, "the check did not run"
+    fits = json.loads(html.unescape(found.group(1)))
+    assert fits["seen"] > 100 and fits["cut"] == []
 
 
 def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
