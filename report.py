@@ -330,8 +330,8 @@ def kit_series(cells: dict, keys, values) -> list[dict]:
 
 def kit_note(cells: dict) -> str:
     models = sorted({variant(k[1])[1][0] for k in cells} - {"no model"})
-    return (f"kit rows: {', '.join(models) or 'no model'}; -ft: its fine-tuned adapter, no demos; "
-            "N=k: k retrieved demos. Full configurations in the tables.")
+    return (f"kit rows: {', '.join(models) or 'no model'}; -ft: with the method's fine-tuned adapter; "
+            "N=k: with k retrieved demos. Full configurations in the tables.")
 
 
 def fig_width(inner: float, title: str, note: str) -> int:
@@ -374,11 +374,10 @@ def swatch(s: dict, x: float, y: float, fig_id: str, line: bool) -> str:
     return f'<rect x="{x}" y="{y}" width="14" height="12" fill="{fill(s, fig_id)}" stroke="{color}"/>'
 
 
-def fill(s: dict, fig_id: str, color: str | None = None, amount: float | None = None) -> str:
+def fill(s: dict, fig_id: str, color: str | None = None) -> str:
+    """A bar's fill: the paper's hatched, the kit's in its row's shade."""
     color = color or s["color"]
-    if s.get("hatch"):
-        return f"url(#{fig_id}-h{color[1:]})"
-    return tint(color, s.get("tint", 0.0) if amount is None else amount)
+    return f"url(#{fig_id}-h{color[1:]})" if s.get("hatch") else tint(color, s.get("tint", 0.0))
 
 
 def marker(s: dict, x: float, y: float) -> str:
@@ -400,8 +399,8 @@ def legend_width(series: Sequence[dict]) -> float:
     return KEY_W + max((text_width(s["name"]) for s in series), default=0) + 10
 
 
-def hatches(fig_id: str, series: Sequence[dict]) -> list[str]:
-    colors = sorted({c for s in series if s.get("hatch") for c in s["colors"]})
+def hatches(fig_id: str, series: Sequence[dict], n_groups: int) -> list[str]:
+    colors = sorted({c for s in series if s.get("hatch") for c in group_colors(s, n_groups)})
     return ["<defs>"] + [f'<pattern id="{fig_id}-h{c[1:]}" patternUnits="userSpaceOnUse" width="6" '
                          f'height="6" patternTransform="rotate(45)"><rect width="6" height="6" '
                          f'fill="#ffffff"/><rect width="3" height="6" fill="{c}"/></pattern>'
@@ -411,6 +410,10 @@ def hatches(fig_id: str, series: Sequence[dict]) -> list[str]:
 def note_lines(note: str, x: float, y: float) -> list[str]:
     return [f'<text class="note" x="{x}" y="{y}" font-size="10" fill="#444444">{html.escape(note)}</text>'] \
         if note else []
+
+
+def group_colors(s: dict, n_groups: int) -> list[str]:
+    return s.get("colors") or [s["color"]] * n_groups
 
 
 def finite(value) -> bool:
@@ -426,8 +429,6 @@ def bar_chart(fig_id: str, title: str, groups: Sequence[str], series: Sequence[d
     named under the axis and there is no legend."""
     esc = html.escape
     bars = [s for s in series if not s.get("reference")]
-    for s in series:
-        s.setdefault("colors", [s.get("color")] * len(groups))
     n_bars = max(len(bars), 1)
     bar_w = max(6.0, min(22.0, 440.0 / max(len(groups) * n_bars, 1)))
     group_w = max(bar_w * n_bars + 18, 7.0 * max((len(g) for g in groups), default=0) + 12)
@@ -438,13 +439,13 @@ def bar_chart(fig_id: str, title: str, groups: Sequence[str], series: Sequence[d
     width = fig_width(left + plot_w + 20 + legend_w, title, note)
     base = top + plot_h + label_h
     height = int(top + max(plot_h + label_h, 18 * len(series) + 10) + (74 if note else 60))
-    out = svg_open(title, width, height) + hatches(fig_id, series)
+    out = svg_open(title, width, height) + hatches(fig_id, series, len(groups))
     out += y_axis(left, top, plot_w, plot_h, y_label, y_max)
     y = lambda v: top + plot_h - max(plot_h * min(v, y_max) / y_max, 1.5)    # a 0 shows as a sliver
     for g, group in enumerate(groups):
         x0 = left + g * group_w + 9
         for i, s in enumerate(bars):
-            value, x, color = s["values"][g], x0 + i * bar_w, s["colors"][g]
+            value, x, color = s["values"][g], x0 + i * bar_w, group_colors(s, len(groups))[g]
             if bar_labels:
                 cx, cy = x + bar_w / 2 + 3, top + plot_h + 8
                 out.append(f'<text class="bar-label" x="{cx:.1f}" y="{cy}" font-size="10" text-anchor="end" '
@@ -467,7 +468,8 @@ def bar_chart(fig_id: str, title: str, groups: Sequence[str], series: Sequence[d
         out.append(f'<text x="{x0 + bar_w * n_bars / 2:.1f}" y="{base + 16:.0f}" '
                    f'text-anchor="middle">{esc(group)}</text>')
     if x_label:
-        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{base + 36:.0f}" text-anchor="middle">{esc(x_label)}</text>')
+        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{base + 36:.0f}" text-anchor="middle">'
+                   f'{esc(x_label)}</text>')
     out += note_lines(note, 16, height - 12)
     if not bar_labels:
         out += legend(series, left + plot_w + 20, top, fig_id)
@@ -573,14 +575,13 @@ def figure_pooled(cells: dict, paper: dict, table: str) -> str:
         row = {m: next((k for k in keys if k[0] == m and labels[k] == name), None) for m in methods}
         series.append({"name": "kit" + name, "colors": [colors[m] for m in methods],
                        "values": [metrics(pooled(cells, row[m]))["sr"] if row[m] else None for m in methods],
-                       "color": colors["mldt"],
                        "tint": max((shade[k][0] for k in row.values() if k), default=0.0)})
     columns = paper[table]["models" if table == "table2" else "columns"]
     for j, column in enumerate(columns):
         if "LongTasks" in column:
             continue
         series.append({"name": f"paper: {column.replace(', all sets', '')}", "hatch": True,
-                       "colors": [colors[m] for m in methods], "color": colors["mldt"],
+                       "colors": [colors[m] for m in methods],
                        "values": [paper[table]["rows"][m][j][0] for m in methods]})
     title = ("SR pooled over the four sets: kit beside the paper's Table 2 (fine-tuned models)"
              if table == "table2" else "SR pooled over the four sets: kit beside the paper's Table 3 (N=3 demos)")

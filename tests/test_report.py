@@ -221,6 +221,17 @@ def test_figure7_is_lines_over_the_bins_with_each_bins_task_count(shipped_like):
     assert texts_of(fig7, "count") == ["n=2", "n=4", "n=2"]
 
 
+def test_rows_that_would_read_alike_add_what_tells_them_apart():
+    m, q = "SmolLM2-135M-Instruct.Q4_1", "Qwen2.5-0.5B-Instruct-Q4_K_M"
+    keys = [("mldt", f"{m}, N=3"), ("mldt", f"{q}, N=3"), ("react", f"{m}, N=3"),
+            ("mldt", f"{m}, +smollm2-135m-mldt, N=0, adapter aaaaaaaa"),
+            ("mldt", f"{m}, +smollm2-135m-mldt, N=0, adapter bbbbbbbb"),
+            ("embodied", f"{m}, +smollm2-135m-embodied, N=3, grammar"), ("oracle", "no model")]
+    names = [report.series_name(k, report.short_labels(keys)) for k in keys]
+    assert names == [f"MLDT N=3 ({m})", f"MLDT N=3 ({q})", "ReAct N=3", "MLDT-ft (adapter aaaaaaaa)",
+                     "MLDT-ft (adapter bbbbbbbb)", "Embodied-ft N=3 grammar", "Oracle"]
+
+
 # ----------------------------------------------------------------------------- headless browser
 
 def png_pixels(data: bytes) -> tuple[int, int, int, list[bytes]]:
