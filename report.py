@@ -564,10 +564,11 @@ def figure8(cells: dict) -> str:
 
 
 def figure_pooled(cells: dict, paper: dict, table: str) -> str:
-    """Pooled SR per method, coloured by method: the kit's rows (kit-ft full, kit N=3 lighter) beside
-    the paper's Table 2 or Table 3 columns (hatched), each bar named under the axis."""
+    """Pooled SR per method, coloured by method: the kit's rows of that table (kit-ft full, kit N=3
+    lighter) beside the paper's Table 2 or Table 3 columns (hatched), each bar named under the axis."""
     methods = ("embodied", "react", "mldt")
-    keys = [k for k in ordered_keys(cells) if k[0] in methods]
+    rows = {(r[0], r[1]) for r in (table2 if table == "table2" else table3)(cells, paper)[1]}
+    keys = [k for k in ordered_keys(cells) if k[0] in methods and k in rows]
     labels, colors, shade = short_labels(ordered_keys(cells)), method_colors(cells), shades(cells)
     names = list(dict.fromkeys(labels[k] for k in keys))
     series = []

@@ -183,8 +183,8 @@ def test_legends_name_each_row_shortly_and_distinctly(shipped_like):
     pooled = svg_of(out, "fig_table2")
     assert texts_of(pooled, "legend") == []             # each bar is named under the axis instead
     assert texts_of(pooled, "bar-label") == (["kit-ft", "kit N=3"] + PAPER_TABLE2) * 3
-    assert texts_of(svg_of(out, "fig_table3"), "bar-label") == ["kit-ft", "kit N=3", "paper: GPT-3.5",
-                                                               "paper: GPT-4"] * 3
+    # Table 3's setting: demos, no adapter
+    assert texts_of(svg_of(out, "fig_table3"), "bar-label") == ["kit N=3", "paper: GPT-3.5", "paper: GPT-4"] * 3
     for name in FIGURES:                                # the model the short labels leave out
         assert MODEL[:-5] in texts_of(svg_of(out, name), "note")[0], name
     table2 = (out / "table2.md").read_text()            # the tables keep the full configuration
