@@ -44,10 +44,14 @@ LIVE_DIR = RUNS_DIR / "live"
 ADAPTERS_DIR = ROOT / "adapters"
 LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
 TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
-SPOT_METHODS = (("mldt", 3), ("embodied", 3))
+# The live spot check of `make reproduce`, chosen to cover the model, both demo rows (each set by one
+# of them) and the fine-tuned MLDT adapter in about a minute and a half on 2 cores: N=3 prompts are
+# prefill-bound at about 2,000 tokens each, the fine-tuned ones short. Entries (method, demos,
+# datasets, model calls per task); tuned_plan adds the MLDT adapter on every set, 2 calls per task.
+SPOT_PLAN = (("mldt", 3, ("indistribution", "longtasks"), 1), ("embodied", 3, ("novelscenes", "noveltasks"), 1))
 STOP_WHEN_DECIDED = True   # the live run cuts what cannot change a score (mldt.py); its manifests say so
 RESTORE = "restore the shipped file (`git checkout -- data/transcripts`)"
-SPOT_CALLS = 2          # live calls per spot-checked task: keeps `make reproduce` to minutes on 2 cores
+SPOT_CALLS = 2          # live calls per spot-checked task of the fine-tuned row
 
 
 # ----------------------------------------------------------------------------- backends
@@ -153,34 +157,45 @@ def oracle_runs(out_root: Path, progress: bool = True, load=None) -> list[Path]:
     return dirs
 
 
-def spot_check(tasks_per_dataset: int = 2, model: str = evaluate.DEFAULT_MODEL, live=None,
+def spot_plan(model: str = evaluate.DEFAULT_MODEL, calls: int | None = None) -> tuple:
+    """The spot check's entries (method, demos, adapter, datasets, calls per task): SPOT_PLAN, then
+    fine-tuned MLDT on every set where its adapter ships; `calls` overrides every entry's."""
+    plan = tuple((method, demos, None, datasets, n) for method, demos, datasets, n in SPOT_PLAN)
+    plan += tuple((method, demos, adapter, DATASETS, SPOT_CALLS)
+                  for method, demos, adapter in tuned_plan(model) if method == "mldt")
+    return plan if calls is None else tuple(entry[:4] + (calls,) for entry in plan)
+
+
+def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, live=None,
                transcripts: Path = TRANSCRIPTS_DIR, methods: Sequence[tuple] | None = None,
-               progress: bool = True, load=None, calls_per_task: int | None = SPOT_CALLS) -> dict:
-    """Rerun the first few tasks of each shipped run named in `methods` (entries (method, demos) or
-    (method, demos, adapter); default SPOT_METHODS, MLDT and Embodied with demos, then fine-tuned
-    MLDT where its adapter ships) of `model` live (`live`, or each model and adapter opened once),
-    the first `calls_per_task` model calls of each task, and compare every live completion byte for
-    byte with the transcript's."""
+               progress: bool = True, load=None, calls_per_task: int | None = None) -> dict:
+    """Rerun the first few tasks of each shipped run named in `methods` (entries (method, demos[,
+    adapter[, datasets[, calls per task]]]), default `spot_plan()`) of `model` live (`live`, or each
+    model and adapter opened once), the first calls of each task (`calls_per_task` where an entry
+    gives none; all when both are None), and compare every live completion byte for byte with the
+    transcript's."""
     import mldt
     if load is None:
         import datagen
         load = datagen.load_tasks
     if methods is None:
-        methods = SPOT_METHODS + tuple(entry for entry in tuned_plan(model) if entry[0] == "mldt")
+        methods = spot_plan(model, calls_per_task)
     shipped = {(name, dataset): (manifest, path) for name, dataset, manifest, path in shipped_runs(transcripts)}
     totals = {"compared": 0, "matched": 0, "tasks": 0, "mismatches": [], "runs": []}
     backends = {}
     for method, demos, *rest in methods:
         adapter = rest[0] if rest else None
+        datasets = rest[1] if len(rest) > 1 else DATASETS
+        calls = rest[2] if len(rest) > 2 else calls_per_task
         name = evaluate.run_name(method, model, adapter, demos, False, "mldt")
-        for dataset in DATASETS:
+        for dataset in datasets:
             if (name, dataset) not in shipped:
                 continue
             manifest, transcript = shipped[(name, dataset)]
             if adapter not in backends:
                 # the shipped completions are full ones: compare them with the model's, not with loop-cut ones
                 backends[adapter] = live or evaluate.open_model(method, model, adapter, settings={"loop_stop": False})
-            checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls_per_task)
+            checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls)
             cut = manifest["planner"].get("stop_when_decided")
             planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False),
                                         **({"stop_when_decided": cut} if cut else {}))
@@ -381,9 +396,10 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("reproduce", help="rebuild the paper's tables from the shipped transcripts "
                               "and spot-check them live (the main job)")
     p.add_argument("--live", action="store_true", help="rerun everything live (hours; resumable)")
-    p.add_argument("--spot", type=int, default=2, help="tasks per test set in the live spot check (0: none)")
-    p.add_argument("--spot-calls", type=int, default=SPOT_CALLS,
-                   help="live model calls compared per spot-checked task (default %(default)s)")
+    p.add_argument("--spot", type=int, default=1, help="tasks per test set in the live spot check (0: none)")
+    p.add_argument("--spot-calls", type=int, default=None,
+                   help="live model calls compared per spot-checked task (default: 1 for the rows with "
+                        f"demos, {SPOT_CALLS} for fine-tuned MLDT; see reproduce.SPOT_PLAN)")
     p.add_argument("--limit", type=int, help="with --live: only the first K tasks per set")
     p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
                    help="with --live: every row (default), only the oracle and the rows with N=3 demos "
