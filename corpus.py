@@ -20,6 +20,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
+import datagen
+import llm
+import mldt
+import sim
 from kit import DATA_DIR, LLM_METHODS, sha256_file, write_atomic
 
 CORPUS_DIR = DATA_DIR / "corpus"
@@ -81,8 +85,6 @@ def _replay_without_demos(task, method: str, answers: Sequence[str]):
     """Plan `task` with `method` and no demos, answering each call with the next teacher answer.
 
     Returns the PlanResult: its outputs carry the demo-free prompts, its plan what the answers mean."""
-    import llm
-    import mldt
 
     queue = list(answers)
 
@@ -100,8 +102,6 @@ def teacher_pairs(task, method: str, teacher: str, backend=None, demos: int = 3,
     `teacher` is `oracle` (mldt.reference_outputs, no model) or a backend spec; `backend` is that
     backend, opened once by the caller. Up to `max_retry` planning-and-execution attempts (only a
     sampling teacher can differ between them); the last attempt counts."""
-    import mldt
-    import sim
 
     if max_retry < 1:
         raise TuneError(f"--max-retry must be at least 1, got {max_retry}")
@@ -152,13 +152,11 @@ def build_corpus(method: str, teacher: str = "oracle", tasks: Sequence | None = 
     if method not in CORPUS_METHODS:
         raise TuneError(f"unknown corpus method {method!r}; choose one of {', '.join(CORPUS_METHODS)}")
     if tasks is None:
-        import datagen
         tasks = datagen.load_tasks("train", "train")
     if not tasks:
         raise TuneError("no training tasks; generate them first (`mldt data`)")
     backend, identity = None, {"kind": "oracle", "source": "mldt.reference_outputs"}
     if teacher != "oracle":
-        import llm
         backend = llm.open_backend(teacher)
         identity = backend.identity()
     out_dir = Path(out_dir or CORPUS_DIR / method)
@@ -276,7 +274,6 @@ def cmd_corpus(args) -> int:
 def _limited_tasks(limit: int | None):
     if limit is None:
         return None
-    import datagen
     return datagen.load_tasks("train", "train")[:limit]
 
 

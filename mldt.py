@@ -42,10 +42,13 @@ import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping, Sequence
 
+import datagen
 import demos as demo_store
-from kit import METHODS  # noqa: F401  (part of this module's contract)
+import grammar
+import llm
 import prompts as P
 import sim
+from kit import METHODS  # noqa: F401  (part of this module's contract)
 from prompts import parse_actions, parse_subtasks  # noqa: F401  (part of this module's contract)
 
 PAPER_MODES = {"embodied": "embodied", "react": "react", "mldt": "multi-layer",
@@ -242,7 +245,6 @@ class LLMPlanner:
         def until(level, marker, parse, before):
             if level not in CUT_LEVELS:
                 return None
-            import llm
             before = list(before)
             name = hashlib.sha256(json.dumps(
                 {"check": DECIDED_CHECK, "rules": rules, "level": level, "goal": task.goal,
@@ -256,7 +258,6 @@ class LLMPlanner:
         return demo_store.load_pool(name, self.demo_dir)
 
     def _grammar(self, level: str, scene) -> str:
-        import grammar   # grammar.py builds the GBNF text; imported only when it is asked for
         if level == "task":
             return grammar.task_grammar(scene_objects(scene, "GRABBABLE"),
                                         scene_objects(scene, "places"),
@@ -272,7 +273,6 @@ class OraclePlanner:
         return {"method": "oracle"}
 
     def plan(self, task, backend=None) -> PlanResult:
-        import sim
         return PlanResult(plan=list(sim.oracle_plan(task.scene, task.goal)))
 
     def reference_records(self, task, reference=None) -> list[dict]:
@@ -319,7 +319,6 @@ class Reference:
     goal-level order), each subgoal with the subtasks serving its target id."""
 
     def __init__(self, task):
-        import sim
         scene, self.scene = task.scene, task.scene
         self.text = P.goal_text(scene, task.goal)
         self.everything = list(sim.oracle(scene, task.goal))
@@ -398,7 +397,6 @@ def build_demo_pools(tasks: Iterable) -> dict[str, list[dict]]:
     action-level pairs (the same pairs, as in the paper)."""
     pools: dict[str, set[tuple[str, str]]] = {name: set() for name in demo_store.POOLS}
     planners = [LLMPlanner(method) for method in PAPER_MODES]
-    import sim
     for task in tasks:
         try:
             reference = Reference(task)
@@ -442,7 +440,6 @@ def register(subparsers) -> None:
 
 
 def _demos_command(args) -> int:
-    import datagen
     try:
         tasks = datagen.load_tasks(args.dataset, args.split)[:args.limit]
     except (ValueError, FileNotFoundError) as err:
@@ -462,7 +459,6 @@ def _demos_command(args) -> int:
 
 
 def _prompts_command(args) -> int:
-    import datagen
     try:
         tasks = datagen.load_tasks(args.dataset, args.split)
         task = next(t for t in tasks if args.task in (None, t.task_id))

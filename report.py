@@ -20,6 +20,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
+import datagen
 import evaluate
 import pages
 from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
@@ -105,7 +106,6 @@ def pooled(cells: dict, key, datasets: Sequence[str] = DATASETS) -> list[dict]:
 def dataset_stats(tasks: Sequence) -> dict:
     """The paper's Table-1 columns (datagen.table1_row: its complexity_calculation definitions),
     averaged over tasks, with the task count and the min-steps range."""
-    import datagen
     goals, steps, objects, variety = datagen.table1_row(tasks) if tasks else [float("nan")] * 4
     return {"tasks": len(tasks), "goals number": goals, "action step": steps,
             "objects number": objects, "objects variety": variety,

@@ -36,9 +36,13 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 import checkpoints
+import fetch
+import llm
+import lora_gguf
 from corpus import (CORPUS_DIR, CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
 from kit import ROOT, staged_dir, write_atomic
+from lora_gguf import TARGET_MODULES
 
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"
@@ -166,7 +170,6 @@ def resolve_precision(precision: str) -> str:
 
 def base_model_path(base: str = DEFAULT_BASE) -> Path:
     """A registry alias (`smollm2-135m`) or a path to a .gguf file."""
-    import fetch
 
     if base in fetch.MODELS:
         path = fetch.MODELS[base].path
@@ -215,7 +218,6 @@ def load_base(base: str = DEFAULT_BASE, cache: bool = True):
 
 
 def _base_sha256(base: str, path: Path) -> str:
-    import fetch
 
     return fetch.MODELS[base].sha256 if base in fetch.MODELS else sha256_file(path)
 
@@ -264,7 +266,6 @@ def apply_lora(model, config: TrainConfig):
     import torch
     from peft import LoraConfig, get_peft_model
 
-    from lora_gguf import TARGET_MODULES
 
     torch.manual_seed(config.seed)
     lora = LoraConfig(r=config.rank, lora_alpha=config.alpha, lora_dropout=config.dropout,
@@ -521,7 +522,6 @@ def _encoded_digest(encoded: list) -> str:
 def export_adapter(peft_model, path: Path, config: TrainConfig,
                    metadata: dict[str, str] | None = None) -> Path:
     """The trained LoRA of `peft_model` as a llama.cpp GGUF adapter (f16), through lora_gguf."""
-    import lora_gguf
 
     state = {name: tensor.numpy() for name, tensor in lora_state(peft_model).items()}
     shape = lora_gguf.LlamaShape.from_config(peft_model.get_base_model().config)
@@ -557,7 +557,6 @@ def verify_adapter(peft_model, tokenizer, adapter_path: Path, examples: Sequence
     comparison: nothing is normalised away. With `control`, the same comparison without the adapter
     (`base_identical`): llama.cpp multiplies Q4_1 weights with 8-bit-quantized activations, so the
     quantized base and its float32 torch copy disagree on some answers already, adapter or not."""
-    import llm
 
     tuned = llm.open_backend(base, adapter=str(adapter_path), adapter_scale=adapter_scale)
     plain = llm.open_backend(base) if control else None
@@ -609,7 +608,6 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
     `base_model` is an already loaded (model, tokenizer) of `base` to use instead of loading it
     (its model gets the LoRA layers). Returns the manifest, or None when `max_steps` stopped the
     run before its end (run it again to go on)."""
-    import fetch
 
     corpus_dir = Path(corpus_dir or CORPUS_DIR / method)
     work_dir = Path(work_dir or WORK_DIR / method)
