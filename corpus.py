@@ -265,7 +265,7 @@ def cmd_corpus(args) -> int:
                                     tasks=_limited_tasks(args.limit))
             print(f"corpus {method}: {manifest['tasks_kept']}/{manifest['tasks']} tasks kept, "
                   f"{manifest['examples']['train']} train and {manifest['examples']['dev']} dev examples")
-    except TuneError as err:
+    except (TuneError, datagen.DataError, OSError) as err:   # OSError: a file that cannot be read or written
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0

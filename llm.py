@@ -342,7 +342,8 @@ class LlamaBackend(Backend):
                 raise ModelError(f"adapter {adapter} does not fit model {path.name} (another base model, "
                                  f"architecture or shape; train it on this model with tune.py).{_recent_log()}") from None
             raise ModelError(f"llama.cpp could not load {path}: it is corrupt, truncated or of an "
-                             f"unsupported architecture.{_recent_log()}") from None
+                             f"unsupported architecture, or its context of n_ctx={self.n_ctx} tokens does not fit "
+                             f"in memory (try a smaller n_ctx).{_recent_log()}") from None
         if adapter and not llama._lora_adapter:
             # llama-cpp-python 0.3.36 tests the adapter pointer against None, so a NULL one (an adapter
             # llama.cpp refused) passes silently and the base model runs alone. Catch it here.

@@ -269,6 +269,13 @@ def test_damaged_task_and_scene_files_are_refused_by_eval_and_grade(data_root, t
     refused(["grade", str(submission), "--dataset", "indistribution"], capsys, fragment)
 
 
+def test_a_damaged_training_file_is_refused_by_corpus(data_root, tmp_path, capsys):
+    (data_root / "tasks" / "train.jsonl").write_bytes(b"\x00garbage\n")
+    refused(["corpus", "--method", "mldt", "--teacher", "oracle", "--limit", "2", "--out", str(tmp_path / "c")],
+            capsys, "not a JSON task record")
+    assert not (tmp_path / "c").exists()
+
+
 def test_the_intact_copy_of_the_data_loads_and_grades(data_root, tmp_path, capsys):
     """The fixture itself is sound: the damage, not the copy, is what the test above refuses."""
     assert cli.main(["eval", "--dataset", "indistribution", "--method", "oracle", "--run",
