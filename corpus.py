@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Callable, Sequence
 
 import datagen
+import backends
 import llm
 import mldt
 import sim
@@ -157,7 +158,7 @@ def build_corpus(method: str, teacher: str = "oracle", tasks: Sequence | None = 
         raise TuneError("no training tasks; generate them first (`mldt data`)")
     backend, identity = None, {"kind": "oracle", "source": "mldt.reference_outputs"}
     if teacher != "oracle":
-        backend = llm.open_backend(teacher)
+        backend = backends.open_backend(teacher)
         identity = backend.identity()
     out_dir = Path(out_dir or CORPUS_DIR / method)
 

@@ -34,8 +34,16 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
+import backends
+import datagen
+import llm
+import mldt
 import plugins
+import sim
+from datagen import DataError
+from grammar import GrammarError
 from kit import DATASETS, METHODS, RESULTS_DIR, ROOT, sha256_text, write_atomic
+from llm import PromptTooLong
 
 RUNS_DIR = RESULTS_DIR / "runs"
 RECORD_SCHEMA = 1
@@ -303,8 +311,6 @@ def _output_entry(output: dict) -> dict:
 
 def run_task(task, planner, backend, rules: str = "mldt") -> dict:
     """Plan, execute and score one task; the record (without run-level fields)."""
-    import sim
-    from llm import PromptTooLong
     started = time.perf_counter()
     meter = _Meter(backend) if backend is not None else None
     record: dict[str, Any] = {"dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
@@ -627,18 +633,17 @@ def run_name(method: str, model: str | None, adapter: str | None, demos: int, gr
 def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None,
                settings: dict | None = None):
     """The backend for a method: None for the oracle, a transcript replay, or a live model; `settings`
-    go to the backend (llm.open_backend), and its identity in the run's manifest records them."""
+    go to the backend (backends.open_backend), and its identity in the run's manifest records them."""
     if method == "oracle":
         return None
-    import llm
     settings = settings or {}
     taken = sorted({"model", "adapter"} & set(settings))
     if taken:
         raise llm.LLMError(f"--set {taken[0]}=...: give the {taken[0]} with --{taken[0]}")
     if replay:       # a model or adapter named picks one backend of a file that recorded several
         match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
-        return llm.open_backend(f"replay:{replay}", **match, **settings)
-    return llm.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **settings)
+        return backends.open_backend(f"replay:{replay}", **match, **settings)
+    return backends.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **settings)
 
 
 def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,
@@ -677,9 +682,7 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
     `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
     decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
     `shard` (I, N): only that part of the tasks (`shard_tasks`; shards.py merges the parts)."""
-    import mldt
     if load is None:
-        import datagen
         load = datagen.load_tasks
     all_tasks = list(load(dataset))
     tasks = all_tasks[:limit]
@@ -739,9 +742,6 @@ def register(subparsers) -> None:
 
 
 def cmd_eval(args) -> int:
-    import llm
-    from datagen import DataError
-    from grammar import GrammarError
     if args.demos < 0 or (args.limit is not None and args.limit < 1):
         print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
         return 2
@@ -760,7 +760,7 @@ def cmd_eval(args) -> int:
         shard = parse_shard(args.shard) if args.shard else None
         if shard is not None and args.run_dir is None:
             name += f"-shard{shard[0]}of{shard[1]}"
-        backend = open_model(args.method, args.model, args.adapter, args.replay, llm.parse_settings(args.set))
+        backend = open_model(args.method, args.model, args.adapter, args.replay, backends.parse_settings(args.set))
         everything = []
         for dataset in datasets:
             if args.run_dir is None:

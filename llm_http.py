@@ -1,6 +1,6 @@
 """The OpenAI-compatible HTTP backend of llm.py, standard library only.
 
-`llm.open_backend("http://host:port/v1", ...)` builds it (also reachable as `llm.HTTPBackend`). It
+`backends.open_backend("http://host:port/v1", ...)` builds it. It
 serves GPT-style rows (`api="chat"`: the prompt as one user message, as the paper's GPT runs) and
 any local server speaking the OpenAI API: llama.cpp's, vLLM, Ollama (`api="completions"`: the raw
 prompt, as the paper's open models see it).

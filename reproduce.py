@@ -34,7 +34,12 @@ import time
 from pathlib import Path
 from typing import Sequence
 
+import datagen
 import evaluate
+import llm
+import mldt
+import report
+from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
 from kit import METHODS, ROOT
 
@@ -66,7 +71,6 @@ def transcript_name(model: str, adapter: str | None = None) -> str:
 def recording_backend(backend, path: Path):
     """A live backend that records every completion in the transcript at `path` and answers from it
     the requests already there (same identity, prompt and parameters), so nothing is computed twice."""
-    import llm
     path.parent.mkdir(parents=True, exist_ok=True)
     store = llm.TranscriptStore(path, fsync=True)   # on disk before the task's record references it
     return llm.ReplayBackend(store, fallback=llm.RecordingBackend(backend, store))
@@ -74,7 +78,6 @@ def recording_backend(backend, path: Path):
 
 def replay_backend(path: Path, identity: dict | None = None):
     """Completions from the transcript at `path`, for the backend `identity` (the run manifest's)."""
-    import llm
     store = _stores.get(path) or _stores.setdefault(path, llm.TranscriptStore(path))
     return llm.ReplayBackend(store, identity=identity)
 
@@ -174,9 +177,7 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
     model and adapter opened once), the first calls of each task (`calls_per_task` where an entry
     gives none; all when both are None), and compare every live completion byte for byte with the
     transcript's."""
-    import mldt
     if load is None:
-        import datagen
         load = datagen.load_tasks
     if methods is None:
         methods = spot_plan(model, calls_per_task)
@@ -281,7 +282,6 @@ def _retrained(backend, adapters: Path) -> str | None:
     sha256), else None. A run whose adapter file is not in `adapters` (not yet trained, or trained
     elsewhere under another name) is left alone; manifests record the adapter's file name only, so the
     live runs, which take their adapters from `adapters`, are the ones this is for."""
-    import llm
     backend = backend if isinstance(backend, dict) else {}
     name, recorded = Path(backend.get("adapter") or "").name, backend.get("adapter_sha256")
     path = adapters / name
@@ -307,7 +307,6 @@ def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, a
     names) limits it to those adapters' rows, so that a live run touches no other row. An adapter with
     a run directory that another process is evaluating is left alone, store and all. The paths
     removed, sorted."""
-    import llm
     removed, busy = [], set()
     wanted = None if only is None else {Path(name).name for name in only}
 
@@ -382,7 +381,6 @@ def ship(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR) -> list[P
 # ----------------------------------------------------------------------------- commands
 
 def tasks_for_table1() -> dict:
-    import datagen
     return {d: datagen.load_tasks(d, "test") for d in DATASETS}
 
 
@@ -425,8 +423,6 @@ def _shown(path: Path) -> Path:
 
 
 def cmd_report(args) -> int:
-    import report
-    from datagen import DataError
     dirs = sorted({d for root in args.runs for d in ([root] if (root / evaluate.MANIFEST).exists()
                                                      else evaluate.find_runs(root))})
     if not dirs:
@@ -443,9 +439,6 @@ def cmd_report(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    import llm
-    import report
-    from datagen import DataError
     started = time.monotonic()
     try:
         if args.no_report and not args.live:

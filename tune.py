@@ -37,7 +37,7 @@ from typing import Callable, Sequence
 
 import checkpoints
 import fetch
-import llm
+import backends
 import lora_gguf
 from corpus import (CORPUS_DIR, CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
@@ -558,8 +558,8 @@ def verify_adapter(peft_model, tokenizer, adapter_path: Path, examples: Sequence
     (`base_identical`): llama.cpp multiplies Q4_1 weights with 8-bit-quantized activations, so the
     quantized base and its float32 torch copy disagree on some answers already, adapter or not."""
 
-    tuned = llm.open_backend(base, adapter=str(adapter_path), adapter_scale=adapter_scale)
-    plain = llm.open_backend(base) if control else None
+    tuned = backends.open_backend(base, adapter=str(adapter_path), adapter_scale=adapter_scale)
+    plain = backends.open_backend(base) if control else None
     details, identical, base_identical, torch_exact, llama_exact = [], 0, 0, 0, 0
     for index, example in enumerate(examples):
         source, target = example_text(example)

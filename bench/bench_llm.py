@@ -29,6 +29,7 @@ sys.path.insert(0, str(ROOT))
 import fetch  # noqa: E402
 import kit  # noqa: E402
 import grammar  # noqa: E402
+import backends  # noqa: E402
 import llm  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "llm.json"
@@ -211,7 +212,7 @@ if sys.argv[1] == "no-extra-bufts":                    # the notes' AMX workarou
         params = default(); params.use_extra_bufts = False; return params
     lc.llama_model_default_params = patched
 import llm
-text = llm.open_backend("smollm2-135m", n_ctx=1024).complete({prompt!r}, 48).text
+text = backends.open_backend("smollm2-135m", n_ctx=1024).complete({prompt!r}, 48).text
 print(json.dumps(hashlib.sha256(text.encode()).hexdigest()))
 """
 
@@ -240,7 +241,7 @@ def bench_transcripts(n: int = 10_000) -> dict:
             recorder.complete(text, 64, STOP)
         write = time.perf_counter() - start
         start = time.perf_counter()
-        replay = llm.open_backend(f"replay:{path}")
+        replay = backends.open_backend(f"replay:{path}")
         opened = time.perf_counter() - start
         start = time.perf_counter()
         for text in prompts:

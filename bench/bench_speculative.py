@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
 import kit  # noqa: E402
+import backends  # noqa: E402
 import llm  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "speculative.json"
@@ -108,7 +109,7 @@ def main(argv=None) -> int:
         print("bench_speculative: skipped: needs the default model (make model) and the shipped transcripts",
               file=sys.stderr)
         return 0
-    backend = llm.open_backend(fetch.DEFAULT_MODEL)
+    backend = backends.open_backend(fetch.DEFAULT_MODEL)
     sample = sample_completions(args.completions)
     tokens = [(backend.tokenize(r["prompt"]), backend.llama.tokenize(r["text"].encode("utf-8"), add_bos=False,
                                                                      special=True)) for r in sample]

@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
+import backends  # noqa: E402
 import llm  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
@@ -69,7 +70,7 @@ def call_accuracy(tasks: list, store, args) -> list[dict]:
 def open_recorded(args, store, penalty: float):
     """The model (and adapter) at `penalty`, answering from `store` what it already holds."""
     settings = {"adapter": args.adapter} if args.adapter else {}
-    live = llm.open_backend(args.model, repeat_penalty=penalty, **settings)
+    live = backends.open_backend(args.model, repeat_penalty=penalty, **settings)
     return llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
 
 

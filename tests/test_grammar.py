@@ -189,8 +189,8 @@ def test_every_grammar_generates_with_llama_cpp(tmp_path):
     script = textwrap.dedent(f"""
         import json, sys
         sys.path.insert(0, {str(ROOT)!r})
-        import llm
-        backend = llm.open_backend("smollm2-135m", n_ctx=1024)
+        import backends
+        backend = backends.open_backend("smollm2-135m", n_ctx=1024)
         cases = json.load(open({str(tmp_path / "cases.json")!r}))
         print(json.dumps({{name: backend.complete(prompt, 40, grammar=gbnf).text
                           for name, (prompt, gbnf) in cases.items()}}))

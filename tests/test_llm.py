@@ -25,6 +25,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
+import backends  # noqa: E402
+import llm_http  # noqa: E402
 import llm  # noqa: E402
 from conftest import MODEL, needs_model  # noqa: E402
 
@@ -82,7 +84,7 @@ def _record_some(path: Path, n: int, identity_seed: int = 0) -> list[llm.Complet
 def test_record_then_replay_gives_the_same_completions(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     recorded = _record_some(path, 20)
-    replay = llm.open_backend(f"replay:{path}")
+    replay = backends.open_backend(f"replay:{path}")
     assert [replay.complete(f"prompt {i}", 32, ["\n\n"]) for i in range(20)] == recorded
     # it is also plain multi-member gzip JSONL
     lines = [json.loads(line) for line in gzip.decompress(path.read_bytes()).splitlines()]
@@ -122,7 +124,7 @@ def test_complete_command_errors_are_messages(tmp_path, monkeypatch, capsys, arg
 def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     _record_some(path, 2)
-    replay = llm.open_backend(f"replay:{path}")
+    replay = backends.open_backend(f"replay:{path}")
     with pytest.raises(llm.TranscriptMissing, match="live=SPEC"):
         replay.complete("prompt 2", 32, ["\n\n"])
     with pytest.raises(llm.TranscriptMissing):                 # another max_tokens is another key
@@ -138,7 +140,7 @@ def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
 
 @needs_model
 def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
-    small = llm.open_backend("smollm2-135m", n_ctx=32)              # the real model, a tiny context
+    small = backends.open_backend("smollm2-135m", n_ctx=32)              # the real model, a tiny context
     long_prompt = "walk to the kitchen and open the fridge, " * 8
     path = tmp_path / "t.jsonl.gz"
     recorder = llm.RecordingBackend(small, llm.TranscriptStore(path))
@@ -146,7 +148,7 @@ def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
         recorder.complete(long_prompt, 8)
     assert live.value.n_ctx == 32 and live.value.tokens == len(small.tokenize(long_prompt)) > 32
     short = recorder.complete("# task:", 4)
-    replay = llm.open_backend(f"replay:{path}")
+    replay = backends.open_backend(f"replay:{path}")
     with pytest.raises(llm.PromptTooLong, match="holds 32") as caught:
         replay.complete(long_prompt, 8)
     assert (caught.value.tokens, caught.value.n_ctx) == (live.value.tokens, 32)
@@ -158,10 +160,10 @@ def test_replay_picks_among_recorded_backends(tmp_path):
     _record_some(path, 1, identity_seed=0)
     _record_some(path, 1, identity_seed=1)
     with pytest.raises(llm.TranscriptError, match="2 recorded backends match"):
-        llm.open_backend(f"replay:{path}")
-    assert llm.open_backend(f"replay:{path}", seed=1).identity() == {"kind": "scripted", "seed": 1}
+        backends.open_backend(f"replay:{path}")
+    assert backends.open_backend(f"replay:{path}", seed=1).identity() == {"kind": "scripted", "seed": 1}
     with pytest.raises(llm.TranscriptError, match="no recorded completions"):
-        llm.open_backend(f"replay:{tmp_path / 'absent.jsonl.gz'}")
+        backends.open_backend(f"replay:{tmp_path / 'absent.jsonl.gz'}")
 
 
 def test_a_cut_at_any_byte_keeps_every_whole_record(tmp_path):
@@ -224,9 +226,9 @@ def test_a_foreign_file_is_refused(tmp_path):
 
 def test_open_backend_rejects_unknown_specs_and_settings():
     with pytest.raises(llm.LLMError, match="unknown backend"):
-        llm.open_backend("no-such-model")
+        backends.open_backend("no-such-model")
     with pytest.raises(llm.LLMError, match="does not take colour"):
-        llm.open_backend("http://127.0.0.1:9/v1", model="m", colour="red")
+        backends.open_backend("http://127.0.0.1:9/v1", model="m", colour="red")
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -236,7 +238,7 @@ def test_open_backend_rejects_unknown_specs_and_settings():
 def backend():
     if fetch.verify(MODEL) is not None:
         pytest.skip("default model missing: run `make model`")
-    return llm.open_backend("smollm2-135m", n_ctx=N_CTX)
+    return backends.open_backend("smollm2-135m", n_ctx=N_CTX)
 
 
 @needs_model
@@ -244,8 +246,8 @@ def test_identity_names_model_checksum_and_settings(backend):
     ident = backend.identity()
     assert ident["model"] == MODEL.filename and ident["model_sha256"] == MODEL.sha256
     assert (ident["n_ctx"], ident["temperature"], ident["repeat_penalty"], ident["adapter"]) == (N_CTX, 0.0, 1.0, None)
-    assert llm.open_backend(str(MODEL.path), n_ctx=N_CTX).identity() == ident      # a path = the alias
-    assert llm.open_backend("smollm2-135m", n_ctx=N_CTX).llama is backend.llama    # one Llama per process
+    assert backends.open_backend(str(MODEL.path), n_ctx=N_CTX).identity() == ident      # a path = the alias
+    assert backends.open_backend("smollm2-135m", n_ctx=N_CTX).llama is backend.llama    # one Llama per process
 
 
 @needs_model
@@ -277,7 +279,7 @@ def test_repeat_penalty_covers_the_prompt_like_hugging_face(backend):
     assert plain in prompt_tokens                               # the answer copies from the prompt
     stock = backend.llama.create_completion(PROMPT, max_tokens=1, temperature=0.0, repeat_penalty=50.0)
     assert backend.tokenize(stock["choices"][0]["text"])[-1] == plain    # llama-cpp-python: generated only
-    penalised = llm.open_backend("smollm2-135m", n_ctx=N_CTX, repeat_penalty=50.0)
+    penalised = backends.open_backend("smollm2-135m", n_ctx=N_CTX, repeat_penalty=50.0)
     assert penalised.llama is backend.llama
     first = penalised.tokenize(penalised.complete(PROMPT, 1).text)[-1]
     assert first not in prompt_tokens                           # the kit: prompt tokens are penalised too
@@ -321,7 +323,7 @@ def test_adapters_apply_and_misfits_are_refused(backend, tmp_path):
     strong = gguf_lora.write_lora(tmp_path / "strong.gguf", layers, value=0.5)
     base_text = backend.complete(PROMPT, 8).text
     for path, same in ((zero, True), (strong, False)):
-        adapted = llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=path)
+        adapted = backends.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=path)
         try:
             ident = adapted.identity()
             assert (ident["adapter"], ident["adapter_sha256"]) == (path.name, llm.file_sha256(path))
@@ -331,16 +333,16 @@ def test_adapters_apply_and_misfits_are_refused(backend, tmp_path):
     misfits = {"incorrect shape": {"blk.0.attn_q.weight": (100, 576)}, "does not exist": {"blk.0.none.weight": (576, 576)}}
     for said, layer in misfits.items():
         with pytest.raises(llm.ModelError, match=f"does not fit(.|\\n)*{said}"):
-            llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "bad.gguf", layer))
+            backends.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "bad.gguf", layer))
     with pytest.raises(llm.ModelError, match="arch mismatch"):
-        llm.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "q.gguf", layers, arch="qwen2"))
+        backends.open_backend("smollm2-135m", n_ctx=N_CTX, adapter=gguf_lora.write_lora(tmp_path / "q.gguf", layers, arch="qwen2"))
 
 
 @needs_model
 def test_recorded_llama_completions_replay_without_the_model(backend, tmp_path):
     path = tmp_path / "t.jsonl.gz"
     live = llm.RecordingBackend(backend, llm.TranscriptStore(path)).complete(PROMPT, 6, ["\n\n"])
-    replay = llm.open_backend(f"replay:{path}", model="smollm2-135m")
+    replay = backends.open_backend(f"replay:{path}", model="smollm2-135m")
     assert replay.identity() == backend.identity()
     assert replay.complete(PROMPT, 6, ["\n\n"]) == live
 
@@ -385,7 +387,7 @@ def server_url():
 
 @needs_model
 def test_http_completions_match_the_local_backend(server_url, backend):
-    remote = llm.open_backend(server_url, repeat_penalty=1.0)
+    remote = backends.open_backend(server_url, repeat_penalty=1.0)
     answer = remote.complete(PROMPT, 10)
     local = backend.complete(PROMPT, 10)
     assert (answer.text, answer.tokens_in, answer.tokens_out, answer.finish_reason) == \
@@ -395,7 +397,7 @@ def test_http_completions_match_the_local_backend(server_url, backend):
 
 @needs_model
 def test_http_chat_sends_one_user_message(server_url):
-    chat = llm.open_backend(server_url, api="chat", repeat_penalty=1.0)
+    chat = backends.open_backend(server_url, api="chat", repeat_penalty=1.0)
     answer = chat.complete("Say hello.", 6)
     assert answer.text.strip() and answer.tokens_out <= 6
     assert answer.tokens_in > 4                      # the chat template wraps the message
@@ -403,11 +405,11 @@ def test_http_chat_sends_one_user_message(server_url):
 
 @needs_model
 def test_http_prompt_too_long_and_a_wrong_path_from_the_real_server(server_url):
-    remote = llm.open_backend(server_url, repeat_penalty=1.0, retries=0)
+    remote = backends.open_backend(server_url, repeat_penalty=1.0, retries=0)
     with pytest.raises(llm.PromptTooLong, match="does not fit"):
         remote.complete("walk to the kitchen and open the fridge. " * 400, 4)     # over 2,048 tokens
     with pytest.raises(llm.LLMError, match="HTTP 404: check the server URL"):
-        llm.open_backend(server_url.rsplit("/", 1)[0] + "/nowhere", retries=0).complete("p", 4)
+        backends.open_backend(server_url.rsplit("/", 1)[0] + "/nowhere", retries=0).complete("p", 4)
 
 
 class _Stub(http.server.BaseHTTPRequestHandler):
@@ -448,7 +450,7 @@ OK = {"choices": [{"text": "walk", "finish_reason": "stop"}], "usage": {"prompt_
 
 
 def _stub_backend(url, **settings):
-    backend = llm.HTTPBackend(url, model="m", backoff=0.001, **settings)
+    backend = llm_http.HTTPBackend(url, model="m", backoff=0.001, **settings)
     backend.sleep = lambda seconds: None
     return backend
 

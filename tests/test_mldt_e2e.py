@@ -12,6 +12,7 @@ import pytest
 import datagen
 import demos as D
 import fetch
+import backends
 import llm
 import mldt
 import sim
@@ -34,7 +35,7 @@ pytestmark = [pytestmark, pytest.mark.skipif(not _ready(), reason="model, data/ 
 
 @pytest.fixture(scope="module")
 def backend():
-    model = llm.open_backend("smollm2-135m")
+    model = backends.open_backend("smollm2-135m")
     yield model
     model.close()
 

@@ -10,6 +10,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 import fetch
+import backends
 import llm
 import runaway
 from runaway import MIN_SPAN, loop_end
@@ -97,16 +98,16 @@ def test_a_replay_with_the_stop_answers_from_full_completions_cut(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def backends():
+def pair():
     if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None:
         pytest.skip("default model missing: run `make model`")
-    return (llm.open_backend("smollm2-135m", n_ctx=2048),
-            llm.open_backend("smollm2-135m", n_ctx=2048, loop_stop=False))
+    return (backends.open_backend("smollm2-135m", n_ctx=2048),
+            backends.open_backend("smollm2-135m", n_ctx=2048, loop_stop=False))
 
 
 @needs_model
-def test_the_live_stop_ends_where_the_rule_cuts_the_full_completion(backends):
-    on, off = backends
+def test_the_live_stop_ends_where_the_rule_cuts_the_full_completion(pair):
+    on, off = pair
     prompt, stop = LINE * 8, ("\n\n",)
     assert on.identity()["loop_stop"] == runaway.RULE and "loop_stop" not in off.identity()
     full = off.complete(prompt, 300, stop=stop)
@@ -120,14 +121,14 @@ def test_the_live_stop_ends_where_the_rule_cuts_the_full_completion(backends):
 
 
 @needs_model
-def test_an_answer_without_a_loop_is_the_same_with_the_stop(backends):
-    on, off = backends
+def test_an_answer_without_a_loop_is_the_same_with_the_stop(pair):
+    on, off = pair
     prompt = "grab milk(id:401) in fridge(id:140)\n"
     first, second = on.complete(prompt, 24), off.complete(prompt, 24)
     assert (first.text, first.tokens_out, first.finish_reason) == (second.text, second.tokens_out, second.finish_reason)
 
 
 def test_the_setting_takes_true_or_false_only():
-    llm.check_setting("loop_stop", False)
+    backends.check_setting("loop_stop", False)
     with pytest.raises(llm.LLMError, match="loop_stop takes true or false"):
-        llm.check_setting("loop_stop", 1)
+        backends.check_setting("loop_stop", 1)

@@ -144,7 +144,7 @@ def test_resuming_with_other_settings_is_refused_by_name(base, corpus, trained):
 
 
 def test_the_exported_adapter_answers_in_llama_cpp_as_the_torch_model_does(base, corpus, trained, tmp_path):
-    import llm
+    import backends
 
     model, _ = trained
     adapter = tune.export_adapter(model, tmp_path / "tiny.gguf", TINY)
@@ -153,7 +153,7 @@ def test_the_exported_adapter_answers_in_llama_cpp_as_the_torch_model_does(base,
     # learned examples have confident answers, which the quantized base must not change
     assert result["identical"] == result["examples"] == 3, result["differences"]
     assert result["backend"]["adapter_sha256"] == tune.sha256_file(adapter)
-    plain = llm.open_backend("smollm2-135m")
+    plain = backends.open_backend("smollm2-135m")
     assert all(plain.complete(e["instruction"], max_tokens=48).text.strip() != e["output"]
                for e in examples)                       # without the adapter the model does not know
 

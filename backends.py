@@ -1,0 +1,182 @@
+"""Opening a model backend by name, with its settings checked, and the `mldt complete` and
+`mldt transcripts` commands.
+
+`open_backend(spec, **settings)`:
+
+    smollm2-135m | path/to/model.gguf     llama.cpp through llama-cpp-python (llm.LlamaBackend)
+    http://host:port[/v1]                 an OpenAI-compatible server (llm_http.HTTPBackend)
+    replay:path/to/file.jsonl.gz          recorded completions (live=SPEC computes and records misses)
+
+and `record=FILE` wraps any of them in a recorder. Every setting is checked against `SETTINGS`, so a
+bad `--set` value is a message naming the setting and its range.
+"""
+from __future__ import annotations
+
+import inspect
+import json
+import math
+import os
+import sys
+from pathlib import Path
+from typing import Any, Sequence
+
+import fetch
+from grammar import GrammarError
+from llm import Backend, LlamaBackend, LLMError, RecordingBackend, ReplayBackend, TranscriptStore
+from llm_http import HTTPBackend
+
+MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
+_INT, _NUMBER, _TEXT, _BOOL = "an integer", "a number", "a string", "true or false"
+# Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
+# (llm_http.py) settings share these names; null passes where the backend's own default is null.
+SETTINGS = {
+    "n_ctx": (_INT, 16, MAX_N_CTX), "n_batch": (_INT, 1, MAX_N_CTX), "threads": (_INT, 1, 1024),
+    "threads_batch": (_INT, 1, 1024), "temperature": (_NUMBER, 0, 100), "top_k": (_INT, 0, None),
+    "top_p": (_NUMBER, 0, 1), "min_p": (_NUMBER, 0, 1), "repeat_penalty": (_NUMBER, 0.01, 100),
+    "penalty_last_n": (_INT, -1, None), "seed": (_INT, 0, 2**32 - 1), "adapter_scale": (_NUMBER, -100, 100),
+    "timeout": (_NUMBER, 0.001, None), "retries": (_INT, 0, 100), "backoff": (_NUMBER, 0, None),
+    "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
+    "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
+    "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
+    "loop_stop": (_BOOL, None, None),
+}
+
+
+def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
+    """An LLMError naming the setting and what it takes, unless `value` fits SETTINGS[name]."""
+    if name not in SETTINGS or (value is None and null_ok):
+        return
+    kind, low, high = SETTINGS[name]
+    if kind == _TEXT:
+        fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
+        allowed = "a non-empty string"
+    elif kind == _BOOL:
+        fits, allowed = isinstance(value, bool), _BOOL
+    else:
+        fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
+            and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \
+            and not (name == "penalty_last_n" and value == 0)
+        allowed = f"{kind} " + (f"from {low} to {high}" if high is not None else f"of at least {low}") \
+            + (" other than 0" if name == "penalty_last_n" else "")
+    if not fits:
+        raise LLMError(f"setting {name}={json.dumps(value, default=str)} is not allowed: {name} takes {allowed}"
+                       + (" (or null for the default)" if null_ok else ""))
+
+
+def _construct(cls, *args, **settings):
+    parameters = inspect.signature(cls).parameters
+    accepted = list(parameters)[len(args):]
+    unknown = sorted(set(settings) - set(accepted))
+    if unknown:
+        raise LLMError(f"{cls.__name__} does not take {', '.join(unknown)}; it takes {', '.join(accepted)}")
+    for name, value in settings.items():
+        check_setting(name, value, null_ok=parameters[name].default is None)
+    return cls(*args, **settings)
+
+
+def open_backend(spec: str, **settings) -> Backend:
+    """A backend from a spec: a model alias or .gguf path, an http(s) URL, or `replay:FILE`.
+
+    `record=FILE` records every completion; with `replay:FILE`, `live=SPEC` answers and records the
+    calls the file lacks (other settings then go to that live backend), and without `live` the
+    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`).
+    """
+    for name in ("record", "live"):
+        check_setting(name, settings.get(name), null_ok=True)
+    record = settings.pop("record", None)
+    if spec.startswith("replay:"):
+        store = TranscriptStore(spec[len("replay:"):])
+        live = settings.pop("live", None)
+        if live:
+            backend = ReplayBackend(store, fallback=RecordingBackend(open_backend(live, **settings), store))
+        else:
+            for name, value in settings.items():
+                check_setting(name, value, null_ok=True)
+            backend = ReplayBackend(store, match=settings)
+    elif spec.startswith(("http://", "https://")):
+        backend = _construct(HTTPBackend, spec, **settings)
+    elif spec in fetch.MODELS or spec.endswith(".gguf") or Path(spec).is_file():
+        backend = _construct(LlamaBackend, spec, **settings)
+    else:
+        raise LLMError(f"unknown backend {spec!r}: use a model alias ({', '.join(sorted(fetch.MODELS))}), "
+                       "a .gguf path, an http(s):// URL or replay:FILE")
+    if record:
+        backend = RecordingBackend(backend, TranscriptStore(record))
+    return backend
+
+
+# ----------------------------------------------------------------------------------------------------
+# command line
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except ValueError:
+        return text
+
+
+def parse_settings(items: Sequence[str]) -> dict:
+    """`--set NAME=VALUE` options as backend settings (VALUE read as JSON where it is JSON)."""
+    malformed = [item for item in items if "=" not in item]
+    if malformed:
+        raise LLMError(f"--set {malformed[0]!r}: write NAME=VALUE, e.g. --set repeat_penalty=1.1")
+    return {name: _parse_value(value) for name, value in (item.split("=", 1) for item in items)}
+
+
+def _cmd_complete(args) -> int:
+    try:
+        settings = parse_settings(args.set)
+    except LLMError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    prompt = sys.stdin.read() if args.prompt == "-" else args.prompt
+    try:
+        grammar_text = Path(args.grammar).read_text(encoding="utf-8") if args.grammar else None
+    except (OSError, UnicodeDecodeError) as err:
+        print(f"error: cannot read the grammar file {args.grammar}: {getattr(err, 'strerror', None) or err}",
+              file=sys.stderr)
+        return 2
+    try:
+        backend = open_backend(args.backend, **settings)
+        result = backend.complete(prompt, args.max_tokens, args.stop, grammar_text)
+    except (LLMError, GrammarError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(result.text)
+    print(f"[{result.tokens_in} tokens in, {result.tokens_out} out, {result.seconds:.2f} s, "
+          f"{result.finish_reason}, key {result.key[:12] if result.key else None}]", file=sys.stderr)
+    return 0
+
+
+def _cmd_transcripts(args) -> int:
+    if not Path(args.file).is_file():   # TranscriptStore would read a missing file as an empty store
+        print(f"error: {args.file}: no such transcript file; the shipped stores are "
+              f"data/transcripts/*.jsonl.gz", file=sys.stderr)
+        return 1
+    try:
+        store = TranscriptStore(args.file)
+        store.verify()                  # every record, so that a corrupt byte anywhere is named
+        identities = store.identities()
+    except (LLMError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.file}: {len(store)} completions, {len(identities)} backend(s)"
+          + (f", {store.torn_bytes} bytes of a cut-off last record" if store.torn_bytes else ""))
+    for ident_id, ident in sorted(identities.items()):
+        print(f"  {ident_id[:12]} {json.dumps(ident, sort_keys=True)}")
+    return 0
+
+
+def register(subparsers) -> None:
+    complete = subparsers.add_parser("complete", help="one completion from a backend (model, URL or replay)")
+    complete.add_argument("prompt", help="the prompt text, or - to read it from stdin")
+    complete.add_argument("--backend", default=fetch.DEFAULT_MODEL, help="alias, .gguf path, URL or replay:FILE")
+    complete.add_argument("--max-tokens", type=int, default=128)
+    complete.add_argument("--stop", action="append", default=[], help="a stop sequence (repeatable)")
+    complete.add_argument("--grammar", help="a GBNF file constraining the output")
+    complete.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                          help="a backend setting, e.g. repeat_penalty=1.1, record=t.jsonl.gz, live=smollm2-135m")
+    complete.set_defaults(run=_cmd_complete)
+    transcripts = subparsers.add_parser("transcripts", help="summarise a transcript file")
+    transcripts.add_argument("file")
+    transcripts.set_defaults(run=_cmd_transcripts)
