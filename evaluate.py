@@ -314,17 +314,22 @@ def run_fields(manifest: dict) -> dict:
 
 def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings: dict, *,
         order: Callable[[Any], Any] | None = None, progress: bool = True,
-        label: str | None = None) -> list[dict]:
+        label: str | None = None, parallel: int = 1) -> list[dict]:
     """Evaluate `tasks` into `run_dir`, resuming what is there; the records of `tasks`, in task order.
 
     `settings` holds every setting that defines the run (dataset, method, demos, rules, ...; `limit`
     may change on resumption). `order` sorts the tasks still to do (e.g. by first prompt, so that
     consecutive prompts share a prefix in the model's KV cache); records are keyed by task id, so
-    the order never changes a number."""
+    the order never changes a number. `parallel` tasks are planned at once, in threads (`_planned`):
+    the backend must take concurrent calls (llm_batch.BatchedLlamaBackend batches them), and the
+    records are the sequential run's, written in the same order."""
+    if not isinstance(parallel, int) or parallel < 1:
+        raise RunError(f"parallel must be a whole number >= 1, not {parallel!r}")
     run_dir = Path(run_dir)
     manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
     with exclusive(run_dir):
-        return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label)
+        return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label,
+                           parallel)
 
 
 class exclusive:
@@ -352,7 +357,7 @@ class exclusive:
 
 
 def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest: dict, order, progress,
-                label) -> list[dict]:
+                label, parallel: int = 1) -> list[dict]:
     records_path = run_dir / RECORDS
     done = {}
     for record in read_records(records_path, repair=True):
@@ -370,13 +375,48 @@ def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest
     fields, rules = run_fields(manifest), settings.get("rules", "mldt")
     meter = Progress(len(tasks), [done[t.task_id] for t in tasks if t.task_id in done],
                      label or f"{settings.get('dataset', '')}/{planner.name}", enabled=progress)
-    for task in todo:
-        record = {**run_task(task, planner, backend, rules), **fields}
+    for task, record in _planned(todo, planner, backend, rules, parallel):
+        record = {**record, **fields}
         append_record(records_path, record)
         done[task.task_id] = record
         meter.update(record)
     meter.finish()
     return [done[t.task_id] for t in tasks]
+
+
+def _planned(todo: Sequence, planner, backend, rules: str, parallel: int = 1):
+    """(task, record of run_task) for each task of `todo`, in its order. With parallel > 1 that many
+    tasks run at once in threads, each blocking on its backend calls, and a finished task waits until
+    every task before it has been yielded. When the caller stops early (an error, Ctrl-C), the tasks
+    not started are dropped and those running fail at their next backend call."""
+    if parallel <= 1 or len(todo) <= 1:
+        for task in todo:
+            yield task, run_task(task, planner, backend, rules)
+        return
+    from concurrent.futures import ThreadPoolExecutor
+    gate = _Gate(backend) if backend is not None else None
+    pool = ThreadPoolExecutor(parallel, thread_name_prefix="mldt-task")
+    try:
+        yield from zip(todo, pool.map(lambda task: run_task(task, planner, gate, rules), todo))
+    finally:
+        if gate is not None:
+            gate.closed = True
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+class _Gate:
+    """Passes calls to a backend until `closed` (a parallel run that is ending), then refuses them."""
+
+    def __init__(self, backend):
+        self._backend, self.closed = backend, False
+
+    def complete(self, *args, **kwargs):
+        if self.closed:
+            raise RunError("the run is stopping: this task is dropped and runs again on resume")
+        return self._backend.complete(*args, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._backend, name)
 
 
 def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
@@ -556,13 +596,16 @@ def run_name(method: str, model: str | None, adapter: str | None, demos: int, gr
 
 
 def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None,
-               settings: dict | None = None):
+               settings: dict | None = None, parallel: int = 1):
     """The backend for a method: None for the oracle, a transcript replay, or a live model; `settings`
-    go to the backend (llm.open_backend), and its identity in the run's manifest records them."""
+    go to the backend (llm.open_backend), and its identity in the run's manifest records them.
+    `parallel` > 1: a local model decodes that many calls at once (llm_batch.py)."""
     if method == "oracle":
         return None
     import llm
-    settings = settings or {}
+    settings = dict(settings or {})
+    if parallel > 1:
+        settings["parallel"] = parallel
     taken = sorted({"model", "adapter"} & set(settings))
     if taken:
         raise llm.LLMError(f"--set {taken[0]}=...: give the {taken[0]} with --{taken[0]}")
@@ -586,11 +629,12 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
                      grammar: bool = False, rules: str = "mldt", limit: int | None = None,
                      model: str | None = None, adapter: str | None = None, order: bool = True,
                      progress: bool = True, load: Callable[[str], Sequence] | None = None,
-                     planner=None, stop_when_decided: bool = False) -> list[dict]:
+                     planner=None, stop_when_decided: bool = False, parallel: int = 1) -> list[dict]:
     """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
     the given one, e.g. a plugin from `grade.load_planner`) and run it (resumable) into `run_dir`.
     `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
-    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens."""
+    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
+    `parallel`: tasks planned at once (see `run`)."""
     import mldt
     if load is None:
         import datagen
@@ -606,7 +650,7 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
         settings["plugin"] = grade.plugin_identity(planner)   # changed student code: resume refused
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
-               label=f"{dataset}/{method}")
+               label=f"{dataset}/{method}", parallel=parallel)
 
 
 def summary_line(label: str, records: Sequence[dict]) -> str:
@@ -641,6 +685,9 @@ def register(subparsers) -> None:
                    help="run directory (with --dataset all: one subfolder per set)")
     p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
     p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
+    p.add_argument("--parallel", type=int, default=1, metavar="K",
+                   help="plan K tasks at once; a local model decodes their calls together in one batch "
+                        "(the same records as K=1, in the same order)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; those that "
                         "change the answers are recorded in the run's manifest, so a run made without them "
@@ -654,8 +701,8 @@ def register(subparsers) -> None:
 def cmd_eval(args) -> int:
     import llm
     from grammar import GrammarError
-    if args.demos < 0 or (args.limit is not None and args.limit < 1):
-        print("error: --demos must be >= 0 and --limit >= 1", file=sys.stderr)
+    if args.demos < 0 or (args.limit is not None and args.limit < 1) or args.parallel < 1:
+        print("error: --demos must be >= 0, --limit >= 1 and --parallel >= 1", file=sys.stderr)
         return 2
     datasets = DATASETS if args.dataset == "all" else (args.dataset,)
     planner = None
@@ -670,7 +717,8 @@ def cmd_eval(args) -> int:
     name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
                     replay=bool(args.replay))
     try:
-        backend = open_model(args.method, args.model, args.adapter, args.replay, llm.parse_settings(args.set))
+        backend = open_model(args.method, args.model, args.adapter, args.replay, llm.parse_settings(args.set),
+                             parallel=args.parallel)
         everything = []
         for dataset in datasets:
             if args.run_dir is None:
@@ -680,7 +728,7 @@ def cmd_eval(args) -> int:
             records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
                                        grammar=args.grammar, rules=args.rules, limit=args.limit,
                                        model=args.model, adapter=args.adapter, planner=planner,
-                                       stop_when_decided=args.stop_when_decided,
+                                       stop_when_decided=args.stop_when_decided, parallel=args.parallel,
                                        order=not (args.no_order or args.planner))  # plugin code runs once
             everything += records
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")

@@ -32,6 +32,7 @@ import os
 import struct
 import sys
 import tempfile
+import threading
 import time
 import warnings
 import zlib
@@ -465,11 +466,22 @@ def _member(kind: bytes, key: bytes, payload: bytes) -> bytes:
     return head + body + struct.pack("<II", zlib.crc32(payload), len(payload) & 0xFFFFFFFF)
 
 
+def _locked(method):
+    """Run a TranscriptStore method under the store's lock (threads share one index and end offset)."""
+    @functools.wraps(method)
+    def run(self, *args):
+        with self._lock:
+            return method(self, *args)
+    return run
+
+
 class TranscriptStore:
-    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key."""
+    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key; safe to share
+    between threads (evaluate.run with parallel > 1) and processes (a file lock)."""
 
     def __init__(self, path: str | os.PathLike, fsync: bool = False):
         self.path, self.fsync = Path(path), fsync
+        self._lock = threading.RLock()
         self._index: dict[bytes, tuple[int, int]] = {}
         self._identity_at: dict[bytes, tuple[int, int]] = {}
         self._identities: dict[str, dict] = {}
@@ -478,6 +490,7 @@ class TranscriptStore:
         self._warned = False
         self._scan()
 
+    @_locked
     def _scan(self) -> None:
         if not self.path.exists():
             return
@@ -537,6 +550,7 @@ class TranscriptStore:
                 self._identities[raw.hex()] = self._read(where)["identity"]
         return dict(self._identities)
 
+    @_locked
     def _append(self, kind: bytes, key: bytes, record: dict) -> None:
         payload = canonical_json(record) + b"\n"
         member = _member(kind, key, payload)
@@ -704,21 +718,30 @@ def open_backend(spec: str, **settings) -> Backend:
 
     `record=FILE` records every completion; with `replay:FILE`, `live=SPEC` answers and records the
     calls the file lacks (other settings then go to that live backend), and without `live` the
-    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`).
+    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`). `parallel=K` (K > 1)
+    opens a llama.cpp model as llm_batch.BatchedLlamaBackend, which decodes K concurrent calls together.
     """
     record = settings.pop("record", None)
+    parallel = settings.pop("parallel", 1)             # concurrent calls; only llama.cpp needs to know
+    if not isinstance(parallel, int) or isinstance(parallel, bool) or parallel < 1:
+        raise LLMError(f"parallel={parallel!r}: give a whole number of concurrent calls >= 1")
     if spec.startswith("replay:"):
         store = TranscriptStore(spec[len("replay:"):])
         live = settings.pop("live", None)
         if live:
-            backend = ReplayBackend(store, fallback=RecordingBackend(open_backend(live, **settings), store))
+            live_backend = open_backend(live, parallel=parallel, **settings)
+            backend = ReplayBackend(store, fallback=RecordingBackend(live_backend, store))
         else:
             backend = ReplayBackend(store, match=settings)
     elif spec.startswith(("http://", "https://")):
         from llm_http import HTTPBackend
         backend = _construct(HTTPBackend, spec, **settings)
     elif spec in fetch.MODELS or spec.endswith(".gguf") or Path(spec).is_file():
-        backend = _construct(LlamaBackend, spec, **settings)
+        if parallel > 1:                               # several calls at once, one batch (llm_batch.py)
+            from llm_batch import BatchedLlamaBackend
+            backend = BatchedLlamaBackend(spec, slots=parallel, **settings)
+        else:
+            backend = _construct(LlamaBackend, spec, **settings)
     else:
         raise LLMError(f"unknown backend {spec!r}: use a model alias ({', '.join(sorted(fetch.MODELS))}), "
                        "a .gguf path, an http(s):// URL or replay:FILE")

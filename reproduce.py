@@ -222,30 +222,35 @@ def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters:
 
 def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_MODEL,
              out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
-             backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR) -> list[Path]:
+             backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR, parallel: int = 1) -> list[Path]:
     """Run the live plan (resumable): entries (method, demos) or (method, demos, adapter); the default
     is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the transcript store of its
     model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
     grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
     where it stopped). `backend` stands in for every model (tests); by default each model and
-    adapter is opened once."""
+    adapter is opened once. `parallel`: tasks planned at once, their calls decoded together
+    (evaluate.run; the same records and transcript entries as one at a time)."""
     plan = LIVE_PLAN + tuned_plan(model) if plan is None else plan
     dirs, stores = [], {}
-    for method, demos, *rest in plan:
+    for at, (method, demos, *rest) in enumerate(plan):
         adapter = rest[0] if rest else None
         name = evaluate.run_name(method, model, adapter, demos, False, "mldt")
         live = None
         if method != "oracle":
             if adapter not in stores:
                 store = transcripts / transcript_name(model, adapter)
-                stores[adapter] = recording_backend(backend or evaluate.open_model(method, model, adapter), store)
+                live_backend = backend or evaluate.open_model(method, model, adapter, parallel=parallel)
+                stores[adapter] = recording_backend(live_backend, store)
             live = stores[adapter]
         for dataset in DATASETS:
             run_dir = out_root / name / dataset
             evaluate.evaluate_dataset(dataset, method, live, run_dir, demos=demos, limit=limit, model=model,
                                       adapter=adapter, progress=progress, load=load,
-                                      stop_when_decided=STOP_WHEN_DECIDED)
+                                      stop_when_decided=STOP_WHEN_DECIDED, parallel=parallel)
             dirs.append(run_dir)
+        later = {entry[2] if len(entry) > 2 else None for entry in plan[at + 1:] if entry[0] != "oracle"}
+        if backend is None and parallel > 1 and live is not None and adapter not in later:
+            stores.pop(adapter).close()      # a batched context holds parallel x n_ctx KV cells: free it
     return dirs
 
 
@@ -393,6 +398,9 @@ def register(subparsers) -> None:
     p.add_argument("--methods", nargs="+", choices=evaluate.METHOD_NAMES, metavar="METHOD",
                    help="with --live: only these methods' rows (e.g. one per core: `--methods react` "
                         "beside `--methods mldt embodied`)")
+    p.add_argument("--parallel", type=int, default=1, metavar="K",
+                   help="with --live: plan K tasks at once, their model calls decoded together in one "
+                        "batch (the same records as K=1)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts "
                    "(with --live or alone; both first retire the runs of adapters retrained since)")
     p.add_argument("--no-report", action="store_true",
@@ -434,6 +442,8 @@ def cmd_reproduce(args) -> int:
     try:
         if args.no_report and not args.live:
             raise RunError("--no-report goes with --live (the other commands exist to build the report)")
+        if args.parallel < 1:
+            raise RunError(f"--parallel {args.parallel}: give a whole number of tasks >= 1")
         plan = live_plan(args.rows, args.methods) if args.live else None
         if args.live or args.ship:
             adapters = None if plan is None else [entry[2] for entry in plan if len(entry) > 2]
@@ -443,7 +453,7 @@ def cmd_reproduce(args) -> int:
             print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             return 0
         if args.live:
-            dirs, check = live_run(plan, limit=args.limit), None
+            dirs, check = live_run(plan, limit=args.limit, parallel=args.parallel), None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             if args.no_report:

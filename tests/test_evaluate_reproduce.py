@@ -309,14 +309,16 @@ def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_fo
 def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
     calls, plan = [], (("react", 3), ("react", 0, "adapters/smollm2-135m-react.gguf"))
     monkeypatch.setattr(reproduce, "retire_stale", lambda only: calls.append(("retire", only)) or [])
-    monkeypatch.setattr(reproduce, "live_run", lambda plan, limit: calls.append(("live", plan, limit)) or [])
+    monkeypatch.setattr(reproduce, "live_run",
+                        lambda plan, limit, parallel: calls.append(("live", plan, limit, parallel)) or [])
     monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
     monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods: plan)
     import report
     monkeypatch.setattr(report, "build_report", lambda *a, **k: pytest.fail("the report was rebuilt"))
-    assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2"]) == 0
+    assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2",
+                           "--parallel", "3"]) == 0
     # only the adapters of the rows it runs are checked for a retraining
-    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, 2), "ship"]
+    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, 2, 3), "ship"]
     assert "report not rebuilt" in capsys.readouterr().out
     assert reproduce.main(["--no-report"]) == 2
     assert "--no-report goes with --live" in capsys.readouterr().err

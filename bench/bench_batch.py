@@ -1,0 +1,127 @@
+"""Batched decoding (llm_batch.py) against one call at a time: byte identity and speed.
+
+Takes N shipped prompts, a seeded sample of the fine-tuned MLDT row's action-level calls (short
+prompts, short answers: the calls the fine-tuned rows make most), and answers each twice with the
+default model: one at a time with LlamaBackend, and with BatchedLlamaBackend from K threads that
+each make one call at a time (as `mldt eval --parallel K` does). It counts the completions whose
+text, token counts, finish reason and key are identical both ways, and the generated tokens per
+second of wall time and per CPU-second of this process, both ways. Writes results/bench/batch.json.
+
+With --adapter, both ways use the row's own LoRA adapter (the shipped answers are then the
+sequential ones too), and the adapter's calls are batched although BatchedLlamaBackend does not
+batch them: this counts what batching them would change (results/bench/batch_adapter.json).
+
+    .venv/bin/python bench/bench_batch.py [--prompts 300] [--slots 8] [--seed 0] [--adapter]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import queue
+import random
+import sys
+import threading
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+import fetch  # noqa: E402
+import llm  # noqa: E402
+import llm_batch  # noqa: E402
+
+OUT = ROOT / "results" / "bench" / "batch.json"
+STORE = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
+ADAPTER = ROOT / "adapters" / "smollm2-135m-mldt.gguf"
+ACTION_CAP = 256                 # mldt.MAX_TOKENS["action"]: the action-level calls
+
+
+def sample_calls(count: int, seed: int) -> list[dict]:
+    """`count` shipped action-level calls (distinct prompts, no grammar), drawn with `seed`."""
+    store = llm.TranscriptStore(STORE)
+    records = (store.get(key) for key in sorted(store.keys()))
+    calls = [r for r in records if "text" in r and r["max_tokens"] == ACTION_CAP and r["grammar"] is None]
+    random.Random(seed).shuffle(calls)
+    if len(calls) < count:
+        raise SystemExit(f"error: {STORE.name} has {len(calls)} action-level calls, fewer than --prompts {count}")
+    return calls[:count]
+
+
+def answer(complete, calls: list[dict], threads: int) -> tuple[list[llm.Completion], float, float]:
+    """The completions of `calls` from `threads` threads making one call at a time; wall and CPU seconds."""
+    jobs: queue.Queue = queue.Queue()
+    for index, call in enumerate(calls):
+        jobs.put((index, call))
+    out: list = [None] * len(calls)
+
+    def work():
+        while True:
+            try:
+                index, call = jobs.get_nowait()
+            except queue.Empty:
+                return
+            out[index] = complete(call["prompt"], call["max_tokens"], call["stop"])
+
+    wall, cpu = time.perf_counter(), time.process_time()
+    workers = [threading.Thread(target=work) for _ in range(threads)]
+    for worker in workers:
+        worker.start()
+    for worker in workers:
+        worker.join()
+    return out, time.perf_counter() - wall, time.process_time() - cpu
+
+
+def fields(completion: llm.Completion) -> tuple:
+    return completion.text, completion.tokens_in, completion.tokens_out, completion.finish_reason, completion.key
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--prompts", type=int, default=300)
+    parser.add_argument("--slots", type=int, default=8, help="sequences decoded together (K)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--adapter", action="store_true", help="with the row's adapter, batched anyway")
+    parser.add_argument("--out", type=Path, default=None, help=f"default {OUT.name} (batch_adapter.json)")
+    args = parser.parse_args(argv)
+    out = args.out or (OUT.with_name("batch_adapter.json") if args.adapter else OUT)
+    if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None or (args.adapter and not ADAPTER.is_file()):
+        print("error: the default model (or with --adapter the MLDT adapter) is missing: run `make model`",
+              file=sys.stderr)
+        return 2
+    calls = sample_calls(args.prompts, args.seed)
+    batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=args.slots,
+                                            **({"adapter": str(ADAPTER)} if args.adapter else {}))
+    sequential = batched.sequential
+    if args.adapter:          # batch the adapter's calls anyway, to count what that would change
+        batched._scheduler = llm_batch._Scheduler(sequential.llama, args.slots, sequential.n_ctx, lora=True)
+        batched._batched = True
+    one, one_wall, one_cpu = answer(sequential.complete, calls, 1)
+    many, many_wall, many_cpu = answer(batched.complete, calls, args.slots)
+    scheduler = batched._scheduler
+    tokens = sum(c.tokens_out for c in one)
+    identical = sum(fields(a) == fields(b) for a, b in zip(one, many))
+    results = {
+        "prompts": len(calls), "slots": args.slots, "seed": args.seed, "store": STORE.name,
+        "adapter": ADAPTER.name if args.adapter else None, "identical": identical,
+        "identical_line": f"{identical} of {len(calls)} batched completions identical to sequential ones",
+        "generated_tokens": tokens, "prompt_tokens": sum(c.tokens_in for c in one),
+        "sequential": {"wall_s": round(one_wall, 2), "cpu_s": round(one_cpu, 2),
+                       "tokens_per_s": round(tokens / one_wall, 2), "tokens_per_cpu_s": round(tokens / one_cpu, 2)},
+        "batched": {"wall_s": round(many_wall, 2), "cpu_s": round(many_cpu, 2),
+                    "tokens_per_s": round(tokens / many_wall, 2), "tokens_per_cpu_s": round(tokens / many_cpu, 2),
+                    "decode_steps": scheduler.steps, "mean_batch": round(scheduler.decoded / max(1, scheduler.steps), 2)},
+        "speedup_wall": round(one_wall / many_wall, 2), "speedup_cpu": round(one_cpu / many_cpu, 2),
+        "threads": sequential.threads, "identity_unchanged": batched.identity() == sequential.identity(),
+    }
+    if args.adapter:
+        results["sequential_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(one, calls))
+        results["batched_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(many, calls))
+    batched.close()
+    fetch.write_atomic(out, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    print(json.dumps(results, indent=2, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
