@@ -10,8 +10,9 @@ stop, grammar); the transcript store records completions under that key and repl
     http://host:port[/v1]                 OpenAI-compatible server (llm_http.py), completions or chat
     replay:path/to/file.jsonl.gz          recorded completions (live=SPEC computes and records misses)
 
-and `record=FILE` wraps any of them in a recorder. This module knows nothing of VirtualHome; llama_cpp
-is imported only when a llama.cpp model is opened.
+and `record=FILE` wraps any of them in a recorder; `parallel=K` opens a llama.cpp model for K concurrent
+calls, decoded together (llm_batch.py). This module knows nothing of VirtualHome; llama_cpp is imported
+only when a llama.cpp model is opened.
 
 Decoding is greedy (temperature 0) with the seed passed on every call, so an answer does not depend on
 the calls before it. `repeat_penalty` (default 1.0) applies llama.cpp's penalty; to mimic Hugging Face's

@@ -107,7 +107,7 @@ class _Scheduler:
                     while not seq.ready and seq.ended is None:
                         self.cv.wait()
                     if not seq.ready:
-                        raise seq.ended
+                        raise llm.LLMError(str(seq.ended))
                     token = seq.ready.popleft()
                     self.cv.notify_all()
                 yield token
@@ -134,9 +134,10 @@ class _Scheduler:
             while True:
                 with self.cv:
                     self._release()
-                    self._admit()
                     if self.stopping:
+                        self._end_all(llm.LLMError("the batched decoder was closed"))
                         return
+                    self._admit()
                     active = [seq for seq in self.active if seq is not None and seq.ended is None]
                     fresh = [seq for seq in active if seq.last is None]
                     step = [seq for seq in active if seq.last is not None and len(seq.ready) < LOOKAHEAD]
@@ -159,9 +160,12 @@ class _Scheduler:
         except BaseException as err:        # a caller must never wait for a worker that is gone
             with self.cv:
                 self.failure = err
-                for seq in [*self.pending, *(s for s in self.active if s is not None)]:
-                    seq.ended = llm.LLMError(f"the batched decoder failed: {err}")
-                self.cv.notify_all()
+                self._end_all(llm.LLMError(f"the batched decoder failed: {err}"))
+
+    def _end_all(self, error: Exception) -> None:
+        for seq in [*self.pending, *(s for s in self.active if s is not None)]:
+            seq.ended = seq.ended or error
+        self.cv.notify_all()
 
     def _release(self) -> None:
         for slot, seq in enumerate(self.active):

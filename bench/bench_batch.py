@@ -81,6 +81,8 @@ def main(argv=None) -> int:
     parser.add_argument("--prompts", type=int, default=300)
     parser.add_argument("--slots", type=int, default=8, help="sequences decoded together (K)")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--max-tokens", type=int, default=None,
+                        help="cap every call at this many tokens (default: the call's own, 256)")
     parser.add_argument("--adapter", action="store_true", help="with the row's adapter, batched anyway")
     parser.add_argument("--out", type=Path, default=None, help=f"default {OUT.name} (batch_adapter.json)")
     args = parser.parse_args(argv)
@@ -90,6 +92,8 @@ def main(argv=None) -> int:
               file=sys.stderr)
         return 2
     calls = sample_calls(args.prompts, args.seed)
+    if args.max_tokens:
+        calls = [{**call, "max_tokens": min(call["max_tokens"], args.max_tokens)} for call in calls]
     batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=args.slots,
                                             **({"adapter": str(ADAPTER)} if args.adapter else {}))
     sequential = batched.sequential
@@ -103,6 +107,7 @@ def main(argv=None) -> int:
     identical = sum(fields(a) == fields(b) for a, b in zip(one, many))
     results = {
         "prompts": len(calls), "slots": args.slots, "seed": args.seed, "store": STORE.name,
+        "max_tokens": args.max_tokens or ACTION_CAP,
         "adapter": ADAPTER.name if args.adapter else None, "identical": identical,
         "identical_line": f"{identical} of {len(calls)} batched completions identical to sequential ones",
         "generated_tokens": tokens, "prompt_tokens": sum(c.tokens_in for c in one),
@@ -115,8 +120,8 @@ def main(argv=None) -> int:
         "threads": sequential.threads, "identity_unchanged": batched.identity() == sequential.identity(),
     }
     if args.adapter:
-        results["sequential_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(one, calls))
-        results["batched_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(many, calls))
+        for name, got in (("sequential", one), ("batched", many)):
+            results[f"{name}_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(got, calls))
     batched.close()
     fetch.write_atomic(out, json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))

@@ -93,7 +93,8 @@ def test_grammar_calls_fall_back_to_sequential_decoding(batched, shipped_calls):
     grammar = 'root ::= "walk" [a-z ]{1,12} "\\n"'
     call = (shipped_calls[0]["prompt"], 24, [])
     before = batched._scheduler.steps
-    assert fields(batched.complete(*call, grammar=grammar)) == fields(batched.sequential.complete(*call, grammar=grammar))
+    alone = batched.sequential.complete(*call, grammar=grammar)
+    assert fields(batched.complete(*call, grammar=grammar)) == fields(alone)
     assert batched._scheduler.steps == before
 
 
@@ -196,13 +197,20 @@ def test_a_live_parallel_run_matches_the_sequential_run(tmp_path):
     tasks = datagen.load_tasks("indistribution")[:3]
     planner = mldt.make_planner("mldt", max_tokens=32, stop_when_decided="mldt")
     settings = {"dataset": "indistribution", "method": "mldt", "rules": "mldt"}
-    records = {}
+    records, store = {}, tmp_path / "t.jsonl.gz"
     for parallel in (1, 3):
         backend = evaluate.open_model("mldt", None, parallel=parallel)
-        records[parallel] = evaluate.run(tasks, planner, backend, tmp_path / str(parallel), settings,
+        live = reproduce.recording_backend(backend, store) if parallel > 1 else backend
+        records[parallel] = evaluate.run(tasks, planner, live, tmp_path / str(parallel), settings,
                                          progress=False, parallel=parallel)
         if parallel > 1:
             assert type(backend).__name__ == "BatchedLlamaBackend" and backend._scheduler.steps > 0
             backend.close()
     assert [evaluate.comparable(r) for r in records[3]] == [evaluate.comparable(r) for r in records[1]]
-    assert sum(r["calls"] for r in records[1]) > 3
+    # the threads recorded every call into the one store, whole, and it replays the run
+    keys = {o["key"] for r in records[3] for o in r["outputs"]}
+    recorded = llm.TranscriptStore(store)
+    assert len(keys) > 3 and set(recorded.keys()) == keys and recorded.torn_bytes == 0
+    replay = llm.ReplayBackend(recorded, match={})
+    again = evaluate.run(tasks, planner, replay, tmp_path / "replay", settings, progress=False, parallel=3)
+    assert [evaluate.comparable(r) for r in again] == [evaluate.comparable(r) for r in records[1]]
