@@ -23,6 +23,7 @@ from typing import Any, Sequence
 import fetch
 from grammar import GrammarError
 from llm import Backend, LlamaBackend, LLMError, RecordingBackend, ReplayBackend, TranscriptStore
+from llm_batch import BatchedLlamaBackend
 from llm_http import HTTPBackend
 
 MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
@@ -38,7 +39,7 @@ SETTINGS = {
     "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
     "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
     "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
-    "loop_stop": (_BOOL, None, None),
+    "loop_stop": (_BOOL, None, None), "parallel": (_INT, 1, 256),
 }
 
 
@@ -63,14 +64,19 @@ def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
                        + (" (or null for the default)" if null_ok else ""))
 
 
-def _construct(cls, *args, **settings):
+def _check(cls, settings: dict, positional: int = 1) -> None:
+    """An LLMError unless `cls` takes every one of `settings`, each within its range (SETTINGS)."""
     parameters = inspect.signature(cls).parameters
-    accepted = list(parameters)[len(args):]
+    accepted = list(parameters)[positional:]
     unknown = sorted(set(settings) - set(accepted))
     if unknown:
         raise LLMError(f"{cls.__name__} does not take {', '.join(unknown)}; it takes {', '.join(accepted)}")
     for name, value in settings.items():
         check_setting(name, value, null_ok=parameters[name].default is None)
+
+
+def _construct(cls, *args, **settings):
+    _check(cls, settings, len(args))
     return cls(*args, **settings)
 
 
@@ -79,16 +85,20 @@ def open_backend(spec: str, **settings) -> Backend:
 
     `record=FILE` records every completion; with `replay:FILE`, `live=SPEC` answers and records the
     calls the file lacks (other settings then go to that live backend), and without `live` the
-    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`).
+    settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`). `parallel=K` (K > 1)
+    opens a llama.cpp model as llm_batch.BatchedLlamaBackend, which decodes K concurrent calls together.
     """
     for name in ("record", "live"):
         check_setting(name, settings.get(name), null_ok=True)
     record = settings.pop("record", None)
+    parallel = settings.pop("parallel", 1)             # concurrent calls; only llama.cpp needs to know
+    check_setting("parallel", parallel)
     if spec.startswith("replay:"):
         store = TranscriptStore(spec[len("replay:"):])
         live = settings.pop("live", None)
         if live:
-            backend = ReplayBackend(store, fallback=RecordingBackend(open_backend(live, **settings), store))
+            live_backend = open_backend(live, parallel=parallel, **settings)
+            backend = ReplayBackend(store, fallback=RecordingBackend(live_backend, store))
         else:
             for name, value in settings.items():
                 check_setting(name, value, null_ok=True)
@@ -96,7 +106,11 @@ def open_backend(spec: str, **settings) -> Backend:
     elif spec.startswith(("http://", "https://")):
         backend = _construct(HTTPBackend, spec, **settings)
     elif spec in fetch.MODELS or spec.endswith(".gguf") or Path(spec).is_file():
-        backend = _construct(LlamaBackend, spec, **settings)
+        if parallel > 1:                               # several calls at once, one batch (llm_batch.py)
+            _check(LlamaBackend, settings)
+            backend = BatchedLlamaBackend(spec, slots=parallel, **settings)
+        else:
+            backend = _construct(LlamaBackend, spec, **settings)
     else:
         raise LLMError(f"unknown backend {spec!r}: use a model alias ({', '.join(sorted(fetch.MODELS))}), "
                        "a .gguf path, an http(s):// URL or replay:FILE")

@@ -5,8 +5,9 @@ itself with `identity()`: a JSON-able dict naming the kind, the model and its sh
 sha256, and every generation setting. A completion's `key` is the sha256 of (identity, prompt, max_tokens,
 stop, grammar); the transcript store records completions under that key and replays them, which is how
 `make reproduce` rebuilds tables without running a model. backends.py opens a backend by name (a
-model alias or .gguf path, an http(s) URL for llm_http.py, replay:FILE) and checks its settings. This
-module knows nothing of VirtualHome; llama_cpp is imported only when a llama.cpp model is opened.
+model alias or .gguf path, an http(s) URL for llm_http.py, replay:FILE; `parallel=K` opens a llama.cpp
+model for K concurrent calls, decoded together by llm_batch.py) and checks its settings. This module
+knows nothing of VirtualHome; llama_cpp is imported only when a llama.cpp model is opened.
 
 Decoding is greedy (temperature 0) with the seed passed on every call, so an answer does not depend on
 the calls before it. `repeat_penalty` (default 1.0) applies llama.cpp's penalty; to mimic Hugging Face's
@@ -27,6 +28,7 @@ import os
 import struct
 import sys
 import tempfile
+import threading
 import time
 import warnings
 import zlib
@@ -534,8 +536,18 @@ def _record_problem(record, kind: bytes, key: bytes) -> str | None:
     return f"has a missing or malformed {', '.join(wrong)}" if wrong else None
 
 
+def _locked(method):
+    """Run a TranscriptStore method under the store's lock (threads share one index and end offset)."""
+    @functools.wraps(method)
+    def run(self, *args):
+        with self._lock:
+            return method(self, *args)
+    return run
+
+
 class TranscriptStore:
-    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key.
+    """An append-only, kill-safe, compressed JSONL file of completions, indexed by key; safe to share
+    between threads (evaluate.run with parallel > 1) and processes (a file lock).
 
     Only a last record cut short (a prefix of a whole record, as a killed write leaves it) is taken
     for an interrupted write; anything else that does not read as records (a header, size, type,
@@ -545,6 +557,7 @@ class TranscriptStore:
 
     def __init__(self, path: str | os.PathLike, fsync: bool = False):
         self.path, self.fsync = Path(path), fsync
+        self._lock = threading.RLock()
         self._index: dict[bytes, tuple[int, int]] = {}
         self._identity_at: dict[bytes, tuple[int, int]] = {}
         self._identities: dict[str, dict] = {}
@@ -558,6 +571,7 @@ class TranscriptStore:
         return TranscriptError(f"{self.path}: byte {byte} is corrupt ({what}); nothing was changed: "
                                "restore the file (a shipped store: `git checkout -- FILE`) or move it away")
 
+    @_locked
     def _scan(self) -> None:
         if not self.path.exists():
             return
@@ -681,6 +695,7 @@ class TranscriptStore:
                 self._identities[raw.hex()] = self._read(where)["identity"]
         return dict(self._identities)
 
+    @_locked
     def _append(self, kind: bytes, key: bytes, record: dict) -> None:
         payload = canonical_json(record) + b"\n"
         member = _member(kind, key, payload)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import gzip
 import json
 import random
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -132,3 +133,20 @@ def test_the_setting_takes_true_or_false_only():
     backends.check_setting("loop_stop", False)
     with pytest.raises(llm.LLMError, match="loop_stop takes true or false"):
         backends.check_setting("loop_stop", 1)
+
+
+@needs_model
+def test_the_batched_backend_stops_a_loop_where_one_call_at_a_time_does(pair):
+    import llm_batch
+    on, _ = pair
+    prompts = [LINE * 8, "# the goal\n" + "put one plate in cabinet(id:57), " * 3]
+    alone = [on.complete(p, 300, stop=("\n\n",)) for p in prompts]
+    batched = llm_batch.BatchedLlamaBackend("smollm2-135m", slots=2, n_ctx=2048)
+    try:
+        with ThreadPoolExecutor(2) as pool:
+            together = list(pool.map(lambda p: batched.complete(p, 300, stop=("\n\n",)), prompts))
+    finally:
+        batched.close()
+    fields = lambda c: (c.text, c.tokens_in, c.tokens_out, c.finish_reason)
+    assert [fields(c) for c in together] == [fields(c) for c in alone]
+    assert all(c.finish_reason == "loop" and c.tokens_out < 300 for c in together)
