@@ -67,7 +67,7 @@ def test_corrupt_model_without_network_is_removed_and_explained(models_copy: Pat
 def test_greedy_generation_is_deterministic():
     from llama_cpp import Llama
 
-    llm = Llama(model_path=str(DEFAULT.path), n_ctx=1024, n_threads=2, verbose=False)
+    llm = Llama(model_path=str(DEFAULT.path), n_ctx=1024, n_threads=1, verbose=False)   # 2 stall on 2 busy cores
     prompt = ("from actions import walk <obj>, grab <obj>, open <obj>, close <obj>\n\n"
               "# task: grab milk(id:401) in fridge(id:140)\ndef task():\n")
 

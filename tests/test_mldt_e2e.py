@@ -13,7 +13,6 @@ import datagen
 import demos as D
 import fetch
 import backends
-import llm
 import mldt
 import sim
 
@@ -46,28 +45,33 @@ def _small_tasks(dataset):
     return sorted(tasks, key=lambda t: (t.min_steps, t.task_id))[:TASKS_PER_SET]
 
 
-@pytest.mark.parametrize("dataset", datagen.DATASETS)
-def test_every_method_runs_with_the_real_model(backend, dataset):
+# Every method on one test set, every set by at least one method: each N=3 prompt is about 2,000
+# tokens of prefill, so all 20 pairs took 9 minutes of a 15-minute suite on 2 cores.
+METHOD_SETS = [(method, datagen.DATASETS[i % len(datagen.DATASETS)]) for i, method in enumerate(LLM_METHODS)]
+
+
+@pytest.mark.parametrize("method, dataset", METHOD_SETS)
+def test_every_method_runs_with_the_real_model(backend, method, dataset):
     planned = 0
     for task in _small_tasks(dataset):
-        for method in LLM_METHODS:
-            planner = mldt.make_planner(method, demos=3, max_tokens=E2E_MAX_TOKENS)
-            try:
-                result = planner.plan(task, backend)
-            except llm.PromptTooLong:
-                continue                              # recorded by evaluate.py as prompt_too_long
-            assert result.calls == len(result.outputs) >= 1
-            for output in result.outputs:
-                assert output["tokens_out"] <= E2E_MAX_TOKENS
-                assert output["prompt"].count("\ndef task():\n") == 4     # 3 demos + the query
-                assert output["finish_reason"] in ("stop", "length")
-            for line in result.plan:
-                assert not isinstance(sim.parse_line(line), sim.ScriptError), line
-            execution = sim.execute(task.scene, result.plan, task.goal, rules="mldt")
-            if not result.plan:
-                assert execution.executable and not execution.success     # an empty plan, as such
-            planned += 1
-    assert planned >= len(LLM_METHODS)        # at least a task's worth of plans: the prompts fit
+        planner = mldt.make_planner(method, demos=3, max_tokens=E2E_MAX_TOKENS)
+        result = planner.plan(task, backend)              # the shortest tasks' prompts fit the context
+        assert result.calls == len(result.outputs) >= 1
+        for output in result.outputs:
+            assert output["tokens_out"] <= E2E_MAX_TOKENS
+            assert output["prompt"].count("\ndef task():\n") == 4     # 3 demos + the query
+            assert output["finish_reason"] in ("stop", "length", "loop")
+        for line in result.plan:
+            assert not isinstance(sim.parse_line(line), sim.ScriptError), line
+        execution = sim.execute(task.scene, result.plan, task.goal, rules="mldt")
+        if not result.plan:
+            assert execution.executable and not execution.success     # an empty plan, as such
+        planned += 1
+    assert planned == TASKS_PER_SET
+
+
+def test_every_method_and_every_set_is_run():
+    assert {m for m, _ in METHOD_SETS} == set(LLM_METHODS) and {d for _, d in METHOD_SETS} == set(datagen.DATASETS)
 
 
 def test_grammar_constrained_decoding_gives_only_calls(backend):
