@@ -23,12 +23,15 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import backends  # noqa: E402
+import evaluate  # noqa: E402
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
-import backends  # noqa: E402
-import llm_http  # noqa: E402
 import llm  # noqa: E402
-from conftest import MODEL, needs_model  # noqa: E402
+import llm_http  # noqa: E402
+import mldt  # noqa: E402
+import shards  # noqa: E402
+from conftest import MODEL, SETTINGS, TASKS, needs_model  # noqa: E402
 
 N_CTX = 2048
 
@@ -393,6 +396,22 @@ def test_http_completions_match_the_local_backend(server_url, backend):
     assert (answer.text, answer.tokens_in, answer.tokens_out, answer.finish_reason) == \
         (local.text, local.tokens_in, local.tokens_out, "length")
     assert remote.identity()["kind"] == "openai-http" and answer.key == remote.key(PROMPT, 10)
+
+
+@needs_model
+def test_parallel_requests_and_shards_over_http_give_the_sequential_records(server_url, tmp_path):
+    """Against the real llama_cpp.server: two shards, each with 3 requests in flight, merge into the
+    records of one sequential run."""
+    remote = backends.open_backend(server_url, repeat_penalty=1.0)
+    planner = mldt.make_planner("embodied", max_tokens=24)
+    whole = evaluate.run(TASKS, planner, remote, tmp_path / "whole", SETTINGS, progress=False)
+    for part in (1, 2):
+        evaluate.run(evaluate.shard_tasks(TASKS, (part, 2)), planner, remote, tmp_path / f"part{part}",
+                     {**SETTINGS, "shard": f"{part}/2"}, progress=False, parallel=3)
+    merged = shards.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
+    assert [evaluate.comparable(r) for r in merged] == \
+        [evaluate.comparable(r) for r in sorted(whole, key=lambda r: r["task_id"])]
+    assert all(r["outputs"] and r["outputs"][0]["tokens_out"] > 0 for r in merged)
 
 
 @needs_model
