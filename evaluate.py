@@ -310,43 +310,40 @@ def _output_entry(output: dict) -> dict:
 
 
 def run_task(task, planner, backend, rules: str = "mldt") -> dict:
-    """Plan, execute and score one task; the record (without run-level fields)."""
+    """Plan, execute and score one task; the record (without run-level fields). A prompt too long for
+    the model's context leaves no plan: the task is recorded as not executable (PROMPT_TOO_LONG)."""
     started = time.perf_counter()
-    meter = _Meter(backend) if backend is not None else None
-    record: dict[str, Any] = {"dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
-                              "task_sha256": task_sha256(task), "rules": rules}
+    meter = _Meter(backend)              # counts the calls even when planning fails part-way
+    too_long = None
     try:
-        result = planner.plan(task, meter)
+        result = planner.plan(task, meter if backend is not None else None)
     except sim.OracleError as err:       # the oracle's own plan: valid task data always has one
         raise RunError(f"task {task.task_id} ({task.dataset}): no plan reaches its goal ({err}); the task "
                        f"data is faulty: regenerate or fix it") from None
     except PromptTooLong as err:
-        execution = sim.execute(task.scene, [], task.goal, rules=rules)
-        record.update(plan=[], outputs=[], dropped=[], calls=meter.calls if meter else 0,
-                      tokens_in=meter.tokens_in if meter else 0, tokens_out=meter.tokens_out if meter else 0,
-                      llm_seconds=meter.seconds if meter else 0.0, executable=False, success=False,
-                      steps_run=0, failed_step=None, error_type=PROMPT_TOO_LONG, message=str(err), skipped=[],
-                      gcr=execution.gcr, unmet=list(execution.unmet),
-                      goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
-                      exec_seconds=0.0)
-        record["seconds"] = time.perf_counter() - started
-        record["kit_seconds"] = record["seconds"] - (meter.wall if meter else 0.0)
-        return record
+        too_long = err
+        result = mldt.PlanResult(plan=[], calls=meter.calls, tokens_in=meter.tokens_in,
+                                 tokens_out=meter.tokens_out, seconds=meter.seconds)
     exec_started = time.perf_counter()
     execution = sim.execute(task.scene, list(result.plan), task.goal, rules=rules)
-    record.update(
-        plan=list(result.plan), outputs=[_output_entry(o) for o in result.outputs],
-        dropped=list(result.dropped), calls=result.calls, tokens_in=result.tokens_in,
-        tokens_out=result.tokens_out, llm_seconds=result.seconds,
-        executable=bool(execution.executable), success=bool(execution.success),
-        steps_run=execution.steps_run, failed_step=execution.failed_step,
-        error_type=execution.error_type, message=execution.message, gcr=execution.gcr,
-        unmet=list(execution.unmet), skipped=[list(s) for s in getattr(execution, "skipped", [])],
-        name_mismatches=[list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
-        goal_status={k: list(v) for k, v in sorted(execution.goal_status.items())},
-        exec_seconds=time.perf_counter() - exec_started)
+    record: dict[str, Any] = {
+        "dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
+        "task_sha256": task_sha256(task), "rules": rules,
+        "plan": list(result.plan), "outputs": [_output_entry(o) for o in result.outputs],
+        "dropped": list(result.dropped), "calls": result.calls, "tokens_in": result.tokens_in,
+        "tokens_out": result.tokens_out, "llm_seconds": result.seconds,
+        "executable": bool(execution.executable), "success": bool(execution.success),
+        "steps_run": execution.steps_run, "failed_step": execution.failed_step,
+        "error_type": execution.error_type, "message": execution.message, "gcr": execution.gcr,
+        "unmet": list(execution.unmet), "skipped": [list(s) for s in getattr(execution, "skipped", [])],
+        "name_mismatches": [list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
+        "goal_status": {k: list(v) for k, v in sorted(execution.goal_status.items())},
+        "exec_seconds": time.perf_counter() - exec_started}
+    if too_long is not None:
+        record.update(executable=False, success=False, error_type=PROMPT_TOO_LONG, message=str(too_long),
+                      exec_seconds=0.0)
     record["seconds"] = time.perf_counter() - started
-    record["kit_seconds"] = record["seconds"] - (meter.wall if meter else 0.0)
+    record["kit_seconds"] = record["seconds"] - meter.wall
     return record
 
 
