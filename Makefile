@@ -11,7 +11,7 @@ PY     := $(VENV)/bin/python
 LLAMA_CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON -DLLAVA_BUILD=OFF
 PYTEST_ARGS ?=
 
-.PHONY: all venv install model peers test reproduce data bench finetune clean
+.PHONY: all venv install model peers test test-train reproduce data bench finetune clean
 
 all: test
 
@@ -60,6 +60,10 @@ $(VENV)/.installed-train: pyproject.toml | $(PY)
 	$(if $(TORCH_INDEX),$(PY) -m pip install --quiet torch==2.13.0 $(TORCH_INDEX),)
 	$(PY) -m pip install --quiet -e '.[train]'
 	touch $@
+
+# The fine-tuning tests with the [train] extra installed (`make test` skips those that need torch).
+test-train: install $(VENV)/.installed-train model
+	$(PY) -m pytest tests/test_tune.py tests/test_tune_train.py $(PYTEST_ARGS)
 
 # Rebuild the corpora and the LoRA adapters (hours on 2 CPU cores). Running it again resumes an
 # interrupted rebuild from its checkpoints in results/tune, and re-exports a finished one from its

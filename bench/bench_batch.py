@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
+import kit  # noqa: E402
 import llm  # noqa: E402
 import llm_batch  # noqa: E402
 
@@ -123,7 +124,7 @@ def main(argv=None) -> int:
         for name, got in (("sequential", one), ("batched", many)):
             results[f"{name}_identical_to_shipped"] = sum(c.text == call["text"] for c, call in zip(got, calls))
     batched.close()
-    fetch.write_atomic(out, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    kit.write_atomic(out, json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))
     return 0
 
