@@ -182,7 +182,7 @@ class _Scheduler:
             if seq.closed:
                 continue
             free = [slot for slot, held in enumerate(self.active) if held is None]
-            shared = {slot: _common_prefix(self.cached[slot], seq.prompt) for slot in free}
+            shared = {slot: common_prefix(self.cached[slot], seq.prompt) for slot in free}
             slot = max(free, key=lambda s: (shared[s], -s))
             keep = min(shared[slot], len(seq.prompt) - 1)   # the last prompt token is always decoded
             self._c.llama_memory_seq_rm(self.memory, slot, keep, -1)
@@ -225,7 +225,7 @@ class _Scheduler:
         return [(seq, self._argmax(i)) for i, seq in enumerate(step)]
 
 
-def _common_prefix(a: list[int], b: list[int]) -> int:
+def common_prefix(a: list[int], b: list[int]) -> int:
     n = 0
     for x, y in zip(a, b):
         if x != y:

@@ -160,6 +160,13 @@ def oracle_runs(out_root: Path, progress: bool = True, load=None) -> list[Path]:
     return dirs
 
 
+def manifest_planner(manifest: dict):
+    """The planner a run's manifest describes: method, demos, grammar and stop_when_decided."""
+    settings, cut = manifest["settings"], manifest["planner"].get("stop_when_decided")
+    return mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
+                             grammar=settings.get("grammar", False), **({"stop_when_decided": cut} if cut else {}))
+
+
 def spot_plan(model: str = evaluate.DEFAULT_MODEL, calls: int | None = None) -> tuple:
     """The spot check's entries (method, demos, adapter, datasets, calls per task): SPOT_PLAN, then
     fine-tuned MLDT on every set where its adapter ships; `calls` overrides every entry's."""
@@ -197,9 +204,7 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
                 # the shipped completions are full ones: compare them with the model's, not with loop-cut ones
                 backends[adapter] = live or evaluate.open_model(method, model, adapter, settings={"loop_stop": False})
             checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls)
-            cut = manifest["planner"].get("stop_when_decided")
-            planner = mldt.make_planner(method, demos=demos, grammar=manifest["settings"].get("grammar", False),
-                                        **({"stop_when_decided": cut} if cut else {}))
+            planner = manifest_planner(manifest)
             for task in list(load(dataset))[:tasks_per_dataset]:
                 checker.next_task()
                 planner.plan(task, checker)

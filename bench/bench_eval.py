@@ -33,6 +33,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import evaluate  # noqa: E402
+from llm_batch import common_prefix  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench" / "eval.json"
 OUT_REQUESTS = evaluate.ROOT / "results" / "bench" / "eval_requests.json"
@@ -125,15 +126,6 @@ def set_scales(grouped: dict) -> dict:
     return {d: sum(values) / len(values) for d, values in sorted(ratios.items())}
 
 
-def shared_prefix(a: list[int], b: list[int]) -> int:
-    n = 0
-    for x, y in zip(a, b):
-        if x != y:
-            break
-        n += 1
-    return n
-
-
 def ordering_savings(backend, methods, demos: int) -> dict:
     """Prompt tokens to prefill for every task's first prompt when the KV cache keeps the previous
     prompt: in task-id order versus evaluate.prompt_order (no generation; tokenizer only)."""
@@ -152,7 +144,7 @@ def ordering_savings(backend, methods, demos: int) -> dict:
             def prefill(order):
                 previous, total = [], 0
                 for task in order:
-                    total += len(tokens[task.task_id]) - shared_prefix(tokens[task.task_id], previous)
+                    total += len(tokens[task.task_id]) - common_prefix(tokens[task.task_id], previous)
                     previous = tokens[task.task_id]
                 return total
             out[f"{method}/{dataset}"] = {"prompt_tokens": sum(map(len, tokens.values())),

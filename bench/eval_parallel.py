@@ -37,7 +37,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
-import mldt  # noqa: E402
 import reproduce  # noqa: E402
 from kit import DATASETS, RESULTS_DIR, write_atomic  # noqa: E402
 
@@ -55,15 +54,9 @@ def shipped_rows() -> dict[str, dict[str, tuple[dict, Path]]]:
     return dict(sorted(rows.items()))
 
 
-def planner_of(manifest: dict):
-    settings, cut = manifest["settings"], manifest["planner"].get("stop_when_decided")
-    return mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                             grammar=settings.get("grammar", False), **({"stop_when_decided": cut} if cut else {}))
-
-
 def runaway_tasks(manifest: dict, transcript: Path, tasks) -> set[str]:
     """The tasks whose shipped run has a completion that ran to its cap (replayed, no model)."""
-    planner, shipped = planner_of(manifest), reproduce.replay_backend(transcript, manifest["backend"])
+    planner, shipped = reproduce.manifest_planner(manifest), reproduce.replay_backend(transcript, manifest["backend"])
     rules = manifest["settings"].get("rules", "mldt")
     return {task.task_id for task in tasks
             if any(o["finish_reason"] == "length" for o in evaluate.run_task(task, planner, shipped, rules)["outputs"])}
@@ -93,7 +86,7 @@ def draw_sample(rows: dict, per_set: int, seed: int) -> dict[str, dict[str, list
 
 
 def timed_pass(tasks: list, manifest: dict, backend, parallel: int) -> tuple[float, list[dict]]:
-    planner, rules = planner_of(manifest), manifest["settings"].get("rules", "mldt")
+    planner, rules = reproduce.manifest_planner(manifest), manifest["settings"].get("rules", "mldt")
     started = time.perf_counter()
     if parallel > 1:
         with ThreadPoolExecutor(parallel) as pool:

@@ -20,7 +20,6 @@ sys.path.insert(0, str(ROOT))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import llm  # noqa: E402
-import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import rules  # noqa: E402
 
@@ -45,10 +44,7 @@ def outcome(task, planner, backend, options: frozenset):
 def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None,
                options: frozenset = NEW) -> dict:
     settings = manifest["settings"]
-    cut = {"stop_when_decided": settings.get("rules", "mldt")} \
-        if manifest["planner"].get("stop_when_decided") and settings["method"] != "oracle" else {}
-    planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                                grammar=settings.get("grammar", False), **cut)
+    planner = reproduce.manifest_planner(manifest)
     backend = reproduce.replay_backend(transcript, manifest["backend"])
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
     changed, missing, old_sr, new_sr, old_exe, new_exe, mismatched = [], [], 0, 0, 0, 0, 0

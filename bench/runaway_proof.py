@@ -25,7 +25,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import llm  # noqa: E402
-import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import runaway  # noqa: E402
 
@@ -51,10 +50,7 @@ class LoopCut:
 def check_run(manifest: dict, transcript: Path, dataset: str) -> dict:
     settings = manifest["settings"]
     rules = settings.get("rules", "mldt")
-    cut = manifest["planner"].get("stop_when_decided")
-    planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                                grammar=settings.get("grammar", False),
-                                **({"stop_when_decided": cut} if cut else {}))
+    planner = reproduce.manifest_planner(manifest)
     shipped = reproduce.replay_backend(transcript, manifest["backend"])
     counts = {"tasks": 0, "touched": 0, "identical": 0, "differ": [], "missing": [],
               "capped": set(), "capped_cut": set(), "cut": {}, "chars": 0, "chars_saved": 0}

@@ -20,7 +20,6 @@ sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
-import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import sim  # noqa: E402
 
@@ -40,10 +39,7 @@ def shipped_plans(limit: int | None = None) -> dict:
     plans = {}
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
         settings = manifest["settings"]
-        cut = {"stop_when_decided": settings.get("rules", "mldt")} \
-            if manifest["planner"].get("stop_when_decided") and settings["method"] != "oracle" else {}
-        planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                                    grammar=settings.get("grammar", False), **cut)
+        planner = reproduce.manifest_planner(manifest)
         backend = reproduce.replay_backend(transcript, manifest["backend"])
         for task in datagen.load_tasks(dataset)[:settings.get("limit")][:limit]:
             record = evaluate.run_task(task, planner, backend)
