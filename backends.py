@@ -22,7 +22,8 @@ from typing import Any, Sequence
 
 import fetch
 from grammar import GrammarError
-from llm import Backend, LlamaBackend, LLMError, RecordingBackend, ReplayBackend, TranscriptStore
+from llm import Backend, LlamaBackend, LLMError
+from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
 from llm_batch import BatchedLlamaBackend
 from llm_http import HTTPBackend
 

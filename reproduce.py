@@ -42,6 +42,7 @@ import report
 from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
 from kit import METHODS, ROOT
+from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
 
 TRANSCRIPTS_DIR = ROOT / "data" / "transcripts"
 REPRODUCE_DIR = RUNS_DIR / "reproduce"
@@ -72,14 +73,14 @@ def recording_backend(backend, path: Path):
     """A live backend that records every completion in the transcript at `path` and answers from it
     the requests already there (same identity, prompt and parameters), so nothing is computed twice."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    store = llm.TranscriptStore(path, fsync=True)   # on disk before the task's record references it
-    return llm.ReplayBackend(store, fallback=llm.RecordingBackend(backend, store))
+    store = TranscriptStore(path, fsync=True)   # on disk before the task's record references it
+    return ReplayBackend(store, fallback=RecordingBackend(backend, store))
 
 
 def replay_backend(path: Path, identity: dict | None = None):
     """Completions from the transcript at `path`, for the backend `identity` (the run manifest's)."""
-    store = _stores.get(path) or _stores.setdefault(path, llm.TranscriptStore(path))
-    return llm.ReplayBackend(store, identity=identity)
+    store = _stores.get(path) or _stores.setdefault(path, TranscriptStore(path))
+    return ReplayBackend(store, identity=identity)
 
 
 _stores: dict = {}
@@ -350,7 +351,7 @@ def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, a
                 manifest_path.parent.rmdir()
     for store in sorted(out_root.glob("*+*.jsonl.gz")) if out_root.exists() else []:
         try:
-            identities = list(llm.TranscriptStore(store).identities().values())
+            identities = list(TranscriptStore(store).identities().values())
         except (OSError, llm.TranscriptError) as err:
             print(f"warning: {store} left alone: {err}", file=sys.stderr)
             continue

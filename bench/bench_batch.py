@@ -30,6 +30,7 @@ sys.path.insert(0, str(ROOT))
 import fetch  # noqa: E402
 import kit  # noqa: E402
 import llm  # noqa: E402
+import transcripts  # noqa: E402
 import llm_batch  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "batch.json"
@@ -40,7 +41,7 @@ ACTION_CAP = 256                 # mldt.MAX_TOKENS["action"]: the action-level c
 
 def sample_calls(count: int, seed: int) -> list[dict]:
     """`count` shipped action-level calls (distinct prompts, no grammar), drawn with `seed`."""
-    store = llm.TranscriptStore(STORE)
+    store = transcripts.TranscriptStore(STORE)
     records = (store.get(key) for key in sorted(store.keys()))
     calls = [r for r in records if "text" in r and r["max_tokens"] == ACTION_CAP and r["grammar"] is None]
     random.Random(seed).shuffle(calls)

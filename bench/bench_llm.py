@@ -31,6 +31,7 @@ import kit  # noqa: E402
 import grammar  # noqa: E402
 import backends  # noqa: E402
 import llm  # noqa: E402
+import transcripts  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "llm.json"
 HEADER = ("from actions import walk <obj>, grab <obj>, switchon <obj>, open <obj>, close <obj>, "
@@ -136,7 +137,7 @@ def bench_overhead(backend, repeats: int) -> dict:
     prompts = [prompt(q, demos=3) for q in QUERIES]
     llama = backend.llama
     with tempfile.TemporaryDirectory() as tmp:
-        recorder = llm.RecordingBackend(backend, llm.TranscriptStore(Path(tmp) / "t.jsonl.gz"))
+        recorder = transcripts.RecordingBackend(backend, transcripts.TranscriptStore(Path(tmp) / "t.jsonl.gz"))
         calls = {
             "bare": lambda p: llama.create_completion(p, max_tokens=32, stop=STOP, temperature=0.0, seed=0),
             "kit": lambda p: backend.complete(p, 32, STOP),
@@ -158,7 +159,7 @@ def bench_overhead(backend, repeats: int) -> dict:
             backend.key(text, 32, STOP)
             backend.tokenize(text)
         own = (time.perf_counter() - start) / n
-        store = llm.TranscriptStore(Path(tmp) / "o.jsonl.gz")
+        store = transcripts.TranscriptStore(Path(tmp) / "o.jsonl.gz")
         sample = backend.complete(prompts[0], 32, STOP)
         start = time.perf_counter()
         for i in range(n):
@@ -235,7 +236,7 @@ def bench_transcripts(n: int = 10_000) -> dict:
     prompts = [prompt(QUERIES[i % 4], demos=3) + f"# {i}\n" for i in range(n)]
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "t.jsonl.gz"
-        recorder = llm.RecordingBackend(scripted, llm.TranscriptStore(path))
+        recorder = transcripts.RecordingBackend(scripted, transcripts.TranscriptStore(path))
         start = time.perf_counter()
         for text in prompts:
             recorder.complete(text, 64, STOP)

@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 import fetch  # noqa: E402
 import kit  # noqa: E402
 import backends  # noqa: E402
-import llm  # noqa: E402
+import transcripts  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "speculative.json"
 STORE = ROOT / "data" / "transcripts" / "smollm2-135m.jsonl.gz"
@@ -43,7 +43,7 @@ CONTEXT = 3000
 
 
 def sample_completions(count: int) -> list[dict]:
-    store = llm.TranscriptStore(STORE)
+    store = transcripts.TranscriptStore(STORE)
     keys = sorted(store.keys())
     random.Random(0).shuffle(keys)
     records = (store.get(key) for key in keys)

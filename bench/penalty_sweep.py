@@ -27,7 +27,7 @@ sys.path.insert(0, str(ROOT))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import backends  # noqa: E402
-import llm  # noqa: E402
+import transcripts  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
 
@@ -71,7 +71,7 @@ def open_recorded(args, store, penalty: float):
     """The model (and adapter) at `penalty`, answering from `store` what it already holds."""
     settings = {"adapter": args.adapter} if args.adapter else {}
     live = backends.open_backend(args.model, repeat_penalty=penalty, **settings)
-    return llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+    return transcripts.ReplayBackend(store, fallback=transcripts.RecordingBackend(live, store))
 
 
 def main(argv=None) -> int:
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=OUT, help="the JSON figures (default %(default)s)")
     args = parser.parse_args(argv)
     tasks = sample(datagen.load_tasks(args.dataset), args.tasks)
-    store = llm.TranscriptStore(TRANSCRIPT)
+    store = transcripts.TranscriptStore(TRANSCRIPT)
     started = time.perf_counter()
     rows = []
     for method in args.methods.split(","):

@@ -21,6 +21,7 @@ import datagen
 import evaluate
 import lidpickle
 import llm
+import transcripts
 import mldt
 import report
 from conftest import SETTINGS, TASKS, reference_backend
@@ -100,7 +101,7 @@ def test_a_flipped_size_byte_is_named_and_nothing_is_cut(tmp_path, capsys):
     path = _flipped(tmp_path, 371)                   # the top byte of the second record's size
     before = path.read_bytes()
     with pytest.raises(llm.TranscriptError, match="byte 371 is corrupt"):
-        llm.TranscriptStore(path)
+        transcripts.TranscriptStore(path)
     refused(["transcripts", str(path)], capsys, "byte 371", code=1)
     recorder = f"record={path}"
     refused(["complete", "hi", "--backend", f"replay:{path}", "--set", "live=smollm2-135m"], capsys,
@@ -113,17 +114,17 @@ def test_a_flipped_size_byte_is_named_and_nothing_is_cut(tmp_path, capsys):
 def test_a_record_that_does_not_decompress_refuses_the_next_write(tmp_path):
     """A corrupt record before the last one is corruption: the store writes nothing to the file."""
     path = tmp_path / "t.jsonl.gz"
-    recorder = llm.RecordingBackend(llm.ScriptedBackend(lambda p: "answer " + p), llm.TranscriptStore(path))
+    recorder = transcripts.RecordingBackend(llm.ScriptedBackend(lambda p: "answer " + p), transcripts.TranscriptStore(path))
     for i in range(3):
         recorder.complete(f"prompt {i}", 8)
-    store = llm.TranscriptStore(path)
+    store = transcripts.TranscriptStore(path)
     offset, length = sorted(store._index.values())[0]
     data = bytearray(path.read_bytes())
     data[offset + length - 12] ^= 0x55               # inside the first completion's deflate data
     path.write_bytes(bytes(data))
-    store = llm.TranscriptStore(path)                # opening reads headers only
+    store = transcripts.TranscriptStore(path)                # opening reads headers only
     with pytest.raises(llm.TranscriptError, match=f"byte {offset} is corrupt"):
-        llm.RecordingBackend(llm.ScriptedBackend(lambda p: "x"), store).complete("new prompt", 8)
+        transcripts.RecordingBackend(llm.ScriptedBackend(lambda p: "x"), store).complete("new prompt", 8)
     assert path.read_bytes() == bytes(data)
 
 

@@ -10,6 +10,7 @@ import pytest
 import cli
 import evaluate
 import kit
+import transcripts
 import reproduce
 from conftest import TASKS, reference_backend
 from conftest import needs_model
@@ -285,12 +286,11 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
 
 
 def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_for_the_user(tmp_path, capsys):
-    import llm
     adapters, out = tmp_path / "adapters", tmp_path / "transcripts"
     adapters.mkdir()
     out.mkdir()
     (adapters / "smollm2-135m-react.gguf").write_bytes(b"GGUF now")
-    store = llm.TranscriptStore(out / "smollm2-135m+smollm2-135m-react.jsonl.gz")
+    store = transcripts.TranscriptStore(out / "smollm2-135m+smollm2-135m-react.jsonl.gz")
     for content in (b"GGUF before", b"GGUF now"):
         store.add_identity({"kind": "llama.cpp", "adapter": "smollm2-135m-react.gguf",
                             "adapter_sha256": evaluate.sha256_text(content.decode())})

@@ -18,6 +18,7 @@ import cli
 import datagen
 import evaluate
 import llm
+import transcripts
 import mldt
 from conftest import SETTINGS, TASKS
 
@@ -45,7 +46,7 @@ def corruptions(data: bytes, seed: int, flips: int, cuts: int) -> list[tuple[str
 def _open(path: Path):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")              # a cut-off last record is reported by a warning
-        return llm.TranscriptStore(path)
+        return transcripts.TranscriptStore(path)
 
 
 def check_store(path: Path, originals: dict[str, dict]) -> str:
@@ -90,11 +91,11 @@ def check_store(path: Path, originals: dict[str, dict]) -> str:
 
 
 def _small_store(path: Path) -> dict[str, dict]:
-    recorder = llm.RecordingBackend(llm.ScriptedBackend(lambda p: f"walk to the {p}\n" * 3),
-                                    llm.TranscriptStore(path))
+    recorder = transcripts.RecordingBackend(llm.ScriptedBackend(lambda p: f"walk to the {p}\n" * 3),
+                                    transcripts.TranscriptStore(path))
     for room in ("kitchen", "bathroom", "bedroom", "livingroom", "hallway"):
         recorder.complete(room, 16, ["\n\n"])
-    store = llm.TranscriptStore(path)
+    store = transcripts.TranscriptStore(path)
     return {key: store.get(key) for key in store.keys()}
 
 
@@ -122,7 +123,7 @@ def test_the_two_bytes_of_the_issue_on_a_shipped_store(tmp_path, byte):
     path = tmp_path / SHIPPED_STORE.name
     path.write_bytes(bytes(data))
     with pytest.raises(llm.TranscriptError, match=f"byte {byte} is corrupt"):
-        llm.TranscriptStore(path)
+        transcripts.TranscriptStore(path)
     assert check_store(path, {}) == "refused"
 
 

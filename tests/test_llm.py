@@ -28,6 +28,7 @@ import evaluate  # noqa: E402
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
 import llm  # noqa: E402
+import transcripts  # noqa: E402
 import llm_http  # noqa: E402
 import mldt  # noqa: E402
 import shards  # noqa: E402
@@ -80,7 +81,7 @@ def test_scripted_backend_answers_records_and_cuts_at_stop():
 def _record_some(path: Path, n: int, identity_seed: int = 0) -> list[llm.Completion]:
     inner = llm.ScriptedBackend(lambda p: f"answer to {p} " * 3)
     inner._identity = {"kind": "scripted", "seed": identity_seed}
-    recorder = llm.RecordingBackend(inner, llm.TranscriptStore(path))
+    recorder = transcripts.RecordingBackend(inner, transcripts.TranscriptStore(path))
     return [recorder.complete(f"prompt {i}", 32, ["\n\n"]) for i in range(n)]
 
 
@@ -133,12 +134,12 @@ def test_replay_miss_is_a_clear_error_unless_live(tmp_path):
     with pytest.raises(llm.TranscriptMissing):                 # another max_tokens is another key
         replay.complete("prompt 1", 33, ["\n\n"])
     live = llm.ScriptedBackend(lambda p: "live " + p)
-    store = llm.TranscriptStore(path)
-    both = llm.ReplayBackend(store, fallback=llm.RecordingBackend(live, store))
+    store = transcripts.TranscriptStore(path)
+    both = transcripts.ReplayBackend(store, fallback=transcripts.RecordingBackend(live, store))
     assert both.complete("new", 8).text == "live new"
     assert live.calls == ["new"]
     assert both.complete("new", 8).text == "live new" and live.calls == ["new"]   # now replayed
-    assert llm.TranscriptStore(path).get(both.key("new", 8))["text"] == "live new"
+    assert transcripts.TranscriptStore(path).get(both.key("new", 8))["text"] == "live new"
 
 
 @needs_model
@@ -146,7 +147,7 @@ def test_prompt_too_long_is_recorded_and_replayed(tmp_path):
     small = backends.open_backend("smollm2-135m", n_ctx=32)              # the real model, a tiny context
     long_prompt = "walk to the kitchen and open the fridge, " * 8
     path = tmp_path / "t.jsonl.gz"
-    recorder = llm.RecordingBackend(small, llm.TranscriptStore(path))
+    recorder = transcripts.RecordingBackend(small, transcripts.TranscriptStore(path))
     with pytest.raises(llm.PromptTooLong) as live:
         recorder.complete(long_prompt, 8)
     assert live.value.n_ctx == 32 and live.value.tokens == len(small.tokenize(long_prompt)) > 32
@@ -173,21 +174,21 @@ def test_a_cut_at_any_byte_keeps_every_whole_record(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     recorded = _record_some(path, 3)
     data = path.read_bytes()
-    whole = llm.TranscriptStore(path)
+    whole = transcripts.TranscriptStore(path)
     ends = sorted(offset + size for offset, size in whole._index.values())
     for cut in range(ends[0] - 3, len(data)):                  # every byte of the last two records
         path.write_bytes(data[:cut])
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            store = llm.TranscriptStore(path)
+            store = transcripts.TranscriptStore(path)
         kept = sum(end <= cut for end in ends)
         assert len(store) == kept
         assert bool(caught) == (cut not in ends)
     path.write_bytes(data[:ends[1] + 7])                        # a torn third record ...
     with pytest.warns(UserWarning, match="cut-off last record"):
-        store = llm.TranscriptStore(path)
+        store = transcripts.TranscriptStore(path)
     store.add("ab" * 32, "00" * 32, "p", 1, (), None, recorded[2])    # ... is cut off before appending
-    reread = llm.TranscriptStore(path)
+    reread = transcripts.TranscriptStore(path)
     assert reread.torn_bytes == 0 and len(reread) == 3
     assert reread.get("ab" * 32)["text"] == recorded[2].text
 
@@ -196,9 +197,9 @@ def test_a_killed_writer_leaves_a_readable_file(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     writer = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(ROOT)!r})
-        import llm
-        store = llm.TranscriptStore({str(path)!r})
-        backend = llm.RecordingBackend(llm.ScriptedBackend(lambda p: p * 200), store)
+        import llm, transcripts
+        store = transcripts.TranscriptStore({str(path)!r})
+        backend = transcripts.RecordingBackend(llm.ScriptedBackend(lambda p: p * 200), store)
         i = 0
         while True:
             backend.complete(f"prompt {{i}} ", 8); i += 1
@@ -213,7 +214,7 @@ def test_a_killed_writer_leaves_a_readable_file(tmp_path):
         proc.wait()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        store = llm.TranscriptStore(path)
+        store = transcripts.TranscriptStore(path)
     assert len(store) >= 50
     for key in store.keys():
         record = store.get(key)
@@ -224,7 +225,7 @@ def test_a_foreign_file_is_refused(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     path.write_bytes(gzip.compress(b'{"a": 1}\n'))
     with pytest.raises(llm.TranscriptError, match="not a kit transcript"):
-        llm.TranscriptStore(path)
+        transcripts.TranscriptStore(path)
 
 
 def test_open_backend_rejects_unknown_specs_and_settings():
@@ -344,7 +345,7 @@ def test_adapters_apply_and_misfits_are_refused(backend, tmp_path):
 @needs_model
 def test_recorded_llama_completions_replay_without_the_model(backend, tmp_path):
     path = tmp_path / "t.jsonl.gz"
-    live = llm.RecordingBackend(backend, llm.TranscriptStore(path)).complete(PROMPT, 6, ["\n\n"])
+    live = transcripts.RecordingBackend(backend, transcripts.TranscriptStore(path)).complete(PROMPT, 6, ["\n\n"])
     replay = backends.open_backend(f"replay:{path}", model="smollm2-135m")
     assert replay.identity() == backend.identity()
     assert replay.complete(PROMPT, 6, ["\n\n"]) == live
@@ -543,10 +544,10 @@ def test_until_is_part_of_the_key_and_replays_from_a_transcript(tmp_path):
     scripted = llm.ScriptedBackend({"p": "a\nb\nc\nd\n"})
     assert scripted.key("p", 8) == llm.transcript_key({"kind": "scripted"}, "p", 8)   # old keys unchanged
     assert scripted.key("p", 8, until=until) != scripted.key("p", 8)
-    store = llm.TranscriptStore(tmp_path / "t.jsonl.gz")
-    recorded = llm.RecordingBackend(scripted, store).complete("p", 8, until=until)
+    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
+    recorded = transcripts.RecordingBackend(scripted, store).complete("p", 8, until=until)
     assert (recorded.text, recorded.finish_reason) == ("a\nb\n", "decided")
-    replay = llm.ReplayBackend(llm.TranscriptStore(tmp_path / "t.jsonl.gz"), identity={"kind": "scripted"})
+    replay = transcripts.ReplayBackend(transcripts.TranscriptStore(tmp_path / "t.jsonl.gz"), identity={"kind": "scripted"})
     assert replay.complete("p", 8, until=until).text == "a\nb\n"
     with pytest.raises(llm.TranscriptMissing):
         replay.complete("p", 8)                          # the full answer was never recorded

@@ -15,6 +15,7 @@ import datagen
 import evaluate
 import fetch
 import llm
+import transcripts
 import reproduce
 from conftest import needs_model
 
@@ -64,7 +65,7 @@ def batched():
 @pytest.fixture(scope="module")
 def shipped_calls() -> list[dict]:
     """Six shipped action-level calls of the fine-tuned MLDT row (distinct short prompts, no grammar)."""
-    store = llm.TranscriptStore(reproduce.TRANSCRIPTS_DIR / "smollm2-135m+smollm2-135m-mldt.jsonl.gz")
+    store = transcripts.TranscriptStore(reproduce.TRANSCRIPTS_DIR / "smollm2-135m+smollm2-135m-mldt.jsonl.gz")
     records = (store.get(key) for key in sorted(store.keys()))
     calls = [r for r in records if "text" in r and r["max_tokens"] == 256 and r["grammar"] is None]
     return calls[:6]
@@ -210,8 +211,8 @@ def test_a_live_parallel_run_matches_the_sequential_run(tmp_path):
     assert [evaluate.comparable(r) for r in records[3]] == [evaluate.comparable(r) for r in records[1]]
     # the threads recorded every call into the one store, whole, and it replays the run
     keys = {o["key"] for r in records[3] for o in r["outputs"]}
-    recorded = llm.TranscriptStore(store)
+    recorded = transcripts.TranscriptStore(store)
     assert len(keys) > 3 and set(recorded.keys()) == keys and recorded.torn_bytes == 0
-    replay = llm.ReplayBackend(recorded, match={})
+    replay = transcripts.ReplayBackend(recorded, match={})
     again = evaluate.run(tasks, planner, replay, tmp_path / "replay", settings, progress=False, parallel=3)
     assert [evaluate.comparable(r) for r in again] == [evaluate.comparable(r) for r in records[1]]

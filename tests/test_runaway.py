@@ -13,6 +13,7 @@ from hypothesis import given, settings, strategies as st
 import fetch
 import backends
 import llm
+import transcripts
 import runaway
 from runaway import MIN_SPAN, loop_end
 
@@ -71,7 +72,7 @@ def test_what_the_demos_show_a_model_is_never_cut():
 
 
 def _store_with(tmp_path, identity, entries):
-    store = llm.TranscriptStore(tmp_path / "t.jsonl.gz")
+    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
     ident_id = store.add_identity(identity)
     for prompt, text, reason, until in entries:
         key = llm.transcript_key(identity, prompt, 64, (), None, until)
@@ -86,7 +87,7 @@ def test_a_replay_with_the_stop_answers_from_full_completions_cut(tmp_path):
     until = llm.Until("u", lambda text: False)
     store = _store_with(tmp_path, full, [("p1", looped, "length", None), ("p2", "walk kitchen\n", "stop", None),
                                          ("p3", decided_at_loop, "decided", until)])
-    replay = llm.ReplayBackend(store, identity={**full, "loop_stop": runaway.RULE})
+    replay = transcripts.ReplayBackend(store, identity={**full, "loop_stop": runaway.RULE})
     cut = replay.complete("p1", 64)
     assert (cut.text, cut.finish_reason) == (looped[:loop_end(looped)], "loop")
     assert cut.key == replay.key("p1", 64) != llm.transcript_key(full, "p1", 64)
@@ -94,8 +95,8 @@ def test_a_replay_with_the_stop_answers_from_full_completions_cut(tmp_path):
     assert loop_end(decided_at_loop) == len(decided_at_loop)
     assert replay.complete("p3", 64, until=until).finish_reason == "decided"
     with pytest.raises(llm.TranscriptMissing):      # a backend without the stop never gets cut answers
-        llm.ReplayBackend(store, identity={**full, "n_ctx": 32, "loop_stop": runaway.RULE}).complete("p1", 64)
-    assert llm.ReplayBackend(store, identity=full).complete("p1", 64).text == looped
+        transcripts.ReplayBackend(store, identity={**full, "n_ctx": 32, "loop_stop": runaway.RULE}).complete("p1", 64)
+    assert transcripts.ReplayBackend(store, identity=full).complete("p1", 64).text == looped
 
 
 @pytest.fixture(scope="module")
