@@ -7,8 +7,12 @@ folder on sys.path before it collects them.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import random
+import subprocess
+import sys
+import textwrap
 from pathlib import Path
 
 import pytest
@@ -316,3 +320,25 @@ def small_graph() -> dict:
 DEFECT_11 = ["[walk] <cabinet> (51)", "[open] <cabinet> (51)", "[walk] <plate> (80)", "[grab] <plate> (80)",
              "[walk] <plate> (81)", "[grab] <plate> (81)", "[putback] <plate> (81) <plate> (80)",
              "[putback] <plate> (80) <plate> (81)"]
+
+
+# --- another process holding a run directory's lock ----------------------------------------------
+
+@contextlib.contextmanager
+def held_lock(run_dir: Path):
+    """Another process holds the lock of `run_dir` (an evaluation running there) meanwhile."""
+    pytest.importorskip("fcntl")
+    run_dir.mkdir(parents=True, exist_ok=True)
+    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
+        import fcntl, time
+        handle = open({str(run_dir / '.lock')!r}, "a")
+        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
+        print("locked", flush=True)
+        time.sleep(60)
+    """)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        yield
+    finally:
+        holder.kill()
+        holder.wait()

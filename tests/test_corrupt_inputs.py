@@ -3,7 +3,6 @@ transcript stores, task and scene files, LID pickles and `--set` values each end
 (`error: ...` and exit 2 from the CLI) or a refusal, never in a traceback, a wrong score or lost data."""
 from __future__ import annotations
 
-import contextlib
 import functools
 import json
 import pickle
@@ -19,12 +18,11 @@ import pytest
 import cli
 import datagen
 import evaluate
-import lidpickle
 import llm
 import transcripts
 import mldt
 import report
-from conftest import SETTINGS, TASKS, reference_backend
+from conftest import SETTINGS, TASKS, held_lock, reference_backend
 
 ROOT = Path(__file__).resolve().parent.parent
 STORE = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
@@ -43,26 +41,6 @@ def refused(argv: list[str], capsys, *fragments: str, code: int = 2) -> str:
     for fragment in fragments:
         assert fragment in err, (fragment, err)
     return err
-
-
-@contextlib.contextmanager
-def held_lock(run_dir: Path):
-    """Another process holds the lock of `run_dir` (an evaluation running there) meanwhile."""
-    pytest.importorskip("fcntl")
-    run_dir.mkdir(parents=True, exist_ok=True)
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import fcntl, time
-        handle = open({str(run_dir / '.lock')!r}, "a")
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        print("locked", flush=True)
-        time.sleep(60)
-    """)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "locked"
-        yield
-    finally:
-        holder.kill()
-        holder.wait()
 
 
 # ----------------------------------------------------------------------------- defect 2: the race

@@ -16,7 +16,7 @@ import evaluate
 import llm
 import mldt
 import sim
-from conftest import SETTINGS, TASKS, reference_backend, tiny_task
+from conftest import SETTINGS, TASKS, held_lock, reference_backend, tiny_task
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -293,20 +293,7 @@ def test_progress_line_reports_done_sr_and_eta():
 
 
 def test_a_run_directory_in_use_by_another_process_is_refused(tmp_path):
-    pytest.importorskip("fcntl")
     evaluate.run(TASKS[:1], mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
-    holder = subprocess.Popen([sys.executable, "-c", textwrap.dedent(f"""
-        import fcntl, sys, time
-        handle = open({str(tmp_path / '.lock')!r}, "a")
-        fcntl.flock(handle.fileno(), fcntl.LOCK_EX)
-        print("locked", flush=True)
-        time.sleep(30)
-    """)], stdout=subprocess.PIPE, text=True)
-    try:
-        assert holder.stdout.readline().strip() == "locked"
-        with pytest.raises(evaluate.RunError, match="in use by another running evaluation"):
-            evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
-    finally:
-        holder.kill()
-        holder.wait()
+    with held_lock(tmp_path), pytest.raises(evaluate.RunError, match="in use by another running evaluation"):
+        evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
     assert len(evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)) == 6
