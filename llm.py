@@ -71,9 +71,13 @@ class Until:
     model writes, and the first time it says True the completion ends there (the newline kept,
     finish_reason "decided"). Decoding is greedy, so the text is exactly the start of the full
     completion. `name` identifies the check and everything it depends on; it is part of the
-    transcript key, so a cut completion is never mistaken for a full one or for another cut."""
+    transcript key, so a cut completion is never mistaken for a full one or for another cut.
+    `earlier` names older checks over the same completions (a rule set's options changed, say): a
+    replay may re-cut what they recorded (transcripts.ReplayBackend), since every recorded cut is the
+    start of the same greedy text."""
     name: str
     check: Callable[[str], bool]
+    earlier: tuple[str, ...] = ()
 
 
 def cut_when_decided(text: str, until: "Until", start: int = 0) -> str | None:

@@ -36,6 +36,7 @@ factory so that `make_planner` (and the command line) can build it by name.
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import sys
 import time
@@ -71,7 +72,10 @@ STOP = {"embodied": (P.GOAL_MARKER,), "react": (P.GOAL_MARKER,), "goal-action": 
 # Levels whose answers stop_when_decided cuts while they are written: the long ones. Action-level
 # answers are a few lines (capped at 256 tokens), so they are left whole and keep their transcript keys.
 CUT_LEVELS = ("embodied", "react", "goal-action")
-DECIDED_CHECK = "decided-v1"     # names the stop_when_decided rule in transcript keys
+# Names the stop_when_decided rule in transcript keys. v2 names the rule set's options too (a v1 name
+# named only the rule set, so its cuts were made under whatever options that set had then); replays
+# re-cut what a v1 name recorded (llm.Until.earlier).
+DECIDED_CHECK = "decided-v2"
 # Which pool each level of each method retrieves demos from (the paper's files without `.json`).
 METHOD_POOLS = {"embodied": {"embodied": "embodied"}, "react": {"react": "react"},
                 "mldt-task": {"goal-action": "goal-action"},
@@ -246,12 +250,18 @@ class LLMPlanner:
             if level not in CUT_LEVELS:
                 return None
             before = list(before)
-            name = hashlib.sha256(json.dumps(
-                {"check": DECIDED_CHECK, "rules": rules, "level": level, "goal": task.goal,
-                 "graph": context, "plan": before}, sort_keys=True).encode("utf-8")).hexdigest()
-            return llm.Until(name, lambda text: decided(before + parse(P.truncate(text.strip(), marker)[0])[0]))
+            fields = {"rules": rules, "level": level, "goal": task.goal, "graph": context, "plan": before}
+            name, *earlier = (_sha256_json(named) for named in
+                              [{"check": DECIDED_CHECK, "options": options, **fields}, {"check": "decided-v1", **fields}]
+                              + [{"check": DECIDED_CHECK, "options": other, **fields} for other in others])
+            return llm.Until(name, lambda text: decided(before + parse(P.truncate(text.strip(), marker)[0])[0]),
+                             earlier=tuple(earlier))
 
-        context = hashlib.sha256(json.dumps(task.scene.to_graph(), sort_keys=True).encode("utf-8")).hexdigest()
+        context = _sha256_json(task.scene.to_graph())
+        options = sorted(sim.DEFAULT_OPTIONS[rules])
+        # the cuts under every other option set of the rule set may be re-cut (llm.Until.earlier)
+        others = [sorted(combo) for n in range(len(sim.OPTIONS) + 1)
+                  for combo in itertools.combinations(sorted(sim.OPTIONS), n) if sorted(combo) != options]
         return decided, until
 
     def _pool(self, name: str):
@@ -263,6 +273,10 @@ class LLMPlanner:
                                         scene_objects(scene, "places"),
                                         scene_objects(scene, "HAS_SWITCH"))
         return grammar.action_grammar(scene_objects(scene), comments=level in ("react", "goal-action"))
+
+
+def _sha256_json(value) -> str:
+    return hashlib.sha256(json.dumps(value, sort_keys=True).encode("utf-8")).hexdigest()
 
 
 class OraclePlanner:

@@ -22,8 +22,8 @@ from typing import Mapping, Sequence
 
 import fetch
 import runaway
-from llm import (Backend, Completion, PromptTooLong, TranscriptError, TranscriptMissing, _ask, canonical_json,
-                 transcript_key)
+from llm import (Backend, Completion, PromptTooLong, TranscriptError, TranscriptMissing, Until, _ask, canonical_json,
+                 cut_when_decided, transcript_key)
 
 # Each record is its own gzip member, so `zcat FILE` prints JSON lines. The member's FEXTRA field
 # (subfield "MT", as BGZF does with "BC") carries the member's size, a record type byte and the
@@ -296,6 +296,26 @@ def _lock(fd: int) -> None:
 
 
 
+def derive(record: Mapping, recut: Until | None, loop: bool) -> dict | None:
+    """A recorded completion as a live call with `recut` as its `until` (None: the recorded one)
+    and with (`loop`) or without the runaway stop would have ended it, or None where that call would
+    have gone on past the recorded text. The call ends at the first of: the first newline where
+    `recut` holds (or, without `recut`, the recorded "decided" end), the rule's loop end (a decided
+    end wins a tie, as in a live stream), else where the record ended if it was the whole completion."""
+    text, reason = record["text"], record["finish_reason"]
+    if recut is not None:
+        cut = cut_when_decided(text, recut)
+        decided = len(cut) if cut is not None else None
+    else:
+        decided = len(text) if reason == "decided" else None
+    end = runaway.loop_end(text) if loop else None
+    if decided is not None and (end is None or decided <= end):
+        return {**record, "text": text[:decided], "finish_reason": "decided"}
+    if end is not None:
+        return {**record, "text": text[:end], "finish_reason": "loop"}
+    return None if reason in ("decided", "loop") else dict(record)
+
+
 class RecordingBackend(Backend):
     """Passes every call to `inner` and records the completion (or its PromptTooLong) in `store`."""
 
@@ -354,7 +374,7 @@ class ReplayBackend(Backend):
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         key = self.key(prompt, max_tokens, stop, grammar, until)
-        record = self.store.get(key) or self._full_answer(prompt, max_tokens, stop, grammar, until)
+        record = self.store.get(key) or self._derived(prompt, max_tokens, stop, grammar, until)
         if record is not None and "error" in record:
             error = record["error"]
             raise PromptTooLong(error["tokens"], error["n_ctx"], error["message"])
@@ -371,20 +391,25 @@ class ReplayBackend(Backend):
             "recorded ones. Re-record it, or pass live=SPEC (e.g. live=smollm2-135m) to compute and "
             "record what is missing.")
 
-    def _full_answer(self, prompt, max_tokens, stop, grammar, until) -> dict | None:
-        """For a backend with the runaway stop: the completion the same backend without it recorded,
-        cut where the rule first sees a loop (the text a live call stops at: decoding is greedy).
-        Its token count and seconds stay those of the recorded full completion."""
-        if "loop_stop" not in self._identity:
-            return None
-        full = {k: v for k, v in self._identity.items() if k != "loop_stop"}
-        record = self.store.get(transcript_key(full, prompt, max_tokens, stop, grammar, until))
-        if record is None or "error" in record:
-            return record
-        end = runaway.loop_end(record["text"])
-        if end is not None and (end < len(record["text"]) or record["finish_reason"] != "decided"):
-            record = {**record, "text": record["text"][:end], "finish_reason": "loop"}
-        return record
+    def _derived(self, prompt, max_tokens, stop, grammar, until) -> dict | None:
+        """The completion a live call would give, derived from one the store holds for the same prompt
+        and parameters under another stop rule: without the runaway stop (where this backend has it:
+        the text is cut where the rule first sees a loop), or under one of `until.earlier` (re-cut at
+        the first newline where `until` holds). Decoding is greedy, so every recorded text is the start
+        of the same full completion; one whose continuation the derivation would need is no use. Token
+        counts and seconds stay the recorded ones."""
+        loop = "loop_stop" in self._identity
+        identities = [self._identity] + ([{k: v for k, v in self._identity.items() if k != "loop_stop"}]
+                                         if loop else [])
+        checks = [(until, False)] + [(Until(name, until.check), True) for name in until.earlier] if until else [(None, False)]
+        for index, (asked, recut) in enumerate(checks):
+            for identity in identities[1:] if index == 0 else identities:
+                record = self.store.get(transcript_key(identity, prompt, max_tokens, stop, grammar, asked))
+                if record is not None and "error" in record:
+                    return record
+                if record is not None and (derived := derive(record, until if recut else None, loop)):
+                    return derived
+        return None
 
     def close(self):
         if self.fallback is not None:
