@@ -32,7 +32,7 @@ import sys
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import backends
 import datagen
@@ -309,9 +309,10 @@ def _output_entry(output: dict) -> dict:
     return entry
 
 
-def run_task(task, planner, backend, rules: str = "mldt") -> dict:
-    """Plan, execute and score one task; the record (without run-level fields). A prompt too long for
-    the model's context leaves no plan: the task is recorded as not executable (PROMPT_TOO_LONG)."""
+def run_task(task, planner, backend, rules: str = "mldt", options: Iterable[str] | None = None) -> dict:
+    """Plan, execute and score one task under `rules` with `options` (None: the rule set's defaults);
+    the record (without run-level fields). A prompt too long for the model's context leaves no plan:
+    the task is recorded as not executable (PROMPT_TOO_LONG)."""
     started = time.perf_counter()
     meter = _Meter(backend)              # counts the calls even when planning fails part-way
     too_long = None
@@ -325,10 +326,11 @@ def run_task(task, planner, backend, rules: str = "mldt") -> dict:
         result = mldt.PlanResult(plan=[], calls=meter.calls, tokens_in=meter.tokens_in,
                                  tokens_out=meter.tokens_out, seconds=meter.seconds)
     exec_started = time.perf_counter()
-    execution = sim.execute(task.scene, list(result.plan), task.goal, rules=rules)
+    options = sorted(sim.DEFAULT_OPTIONS[rules] if options is None else options)
+    execution = sim.execute(task.scene, list(result.plan), task.goal, rules=rules, options=options)
     record: dict[str, Any] = {
         "dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
-        "task_sha256": task_sha256(task), "rules": rules,
+        "task_sha256": task_sha256(task), "rules": rules, "rule_options": options,
         "plan": list(result.plan), "outputs": [_output_entry(o) for o in result.outputs],
         "dropped": list(result.dropped), "calls": result.calls, "tokens_in": result.tokens_in,
         "tokens_out": result.tokens_out, "llm_seconds": result.seconds,
@@ -418,10 +420,10 @@ def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest
     todo = [t for t in tasks if t.task_id not in done]
     if order is not None:
         todo.sort(key=order)
-    fields, rules = run_fields(manifest), settings.get("rules", "mldt")
+    fields, (rules, options) = run_fields(manifest), run_rules(settings)
     meter = Progress(len(tasks), [done[t.task_id] for t in tasks if t.task_id in done],
                      label or f"{settings.get('dataset', '')}/{planner.name}", enabled=progress)
-    for task, record in _planned(todo, planner, backend, rules, parallel):
+    for task, record in _planned(todo, planner, backend, rules, options, parallel):
         record = {**record, **fields}
         append_record(records_path, record)
         done[task.task_id] = record
@@ -430,20 +432,28 @@ def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest
     return [done[t.task_id] for t in tasks]
 
 
-def _planned(todo: Sequence, planner, backend, rules: str, parallel: int = 1):
+def run_rules(settings: Mapping) -> tuple[str, list[str]]:
+    """(rule set, rule options) a run's settings score with; a manifest written before runs recorded
+    their options was scored with the rule set's LEGACY_OPTIONS."""
+    rules = settings.get("rules", "mldt")
+    options = settings.get("rule_options")
+    return rules, sorted(sim.LEGACY_OPTIONS[rules] if options is None else options)
+
+
+def _planned(todo: Sequence, planner, backend, rules: str, options: Sequence[str], parallel: int = 1):
     """(task, record of run_task) for each task of `todo`, in its order. With parallel > 1 that many
     tasks run at once in threads, each blocking on its backend calls, and a finished task waits until
     every task before it has been yielded. When the caller stops early (an error, Ctrl-C), the tasks
     not started are dropped and those running fail at their next backend call."""
     if parallel <= 1 or len(todo) <= 1:
         for task in todo:
-            yield task, run_task(task, planner, backend, rules)
+            yield task, run_task(task, planner, backend, rules, options)
         return
     from concurrent.futures import ThreadPoolExecutor
     gate = _Gate(backend) if backend is not None else None
     pool = ThreadPoolExecutor(parallel, thread_name_prefix="mldt-task")
     try:
-        yield from zip(todo, pool.map(lambda task: run_task(task, planner, gate, rules), todo))
+        yield from zip(todo, pool.map(lambda task: run_task(task, planner, gate, rules, options), todo))
     finally:
         if gate is not None:
             gate.closed = True
@@ -687,10 +697,13 @@ def open_model(method: str, model: str | None, adapter: str | None = None, repla
 
 
 def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,
-                  all_tasks: Sequence, model: str | None, adapter: str | None) -> dict:
-    """The settings a run's manifest holds (the backend adds its own identity: model, sha256...)."""
+                  all_tasks: Sequence, model: str | None, adapter: str | None,
+                  rule_options: Iterable[str] | None = None) -> dict:
+    """The settings a run's manifest holds (the backend adds its own identity: model, sha256...);
+    `rule_options` None: the rule set's defaults."""
+    options = sim.DEFAULT_OPTIONS[rules] if rule_options is None else rule_options
     return {"dataset": dataset, "split": "test", "tasks": len(all_tasks), "method": method, "demos": demos,
-            "grammar": bool(grammar), "rules": rules, "limit": limit,
+            "grammar": bool(grammar), "rules": rules, "rule_options": sorted(options), "limit": limit,
             "model": None if method == "oracle" else Path(model or DEFAULT_MODEL).name,
             "adapter": Path(adapter).name if adapter else None,
             "dataset_sha256": tasks_sha256(all_tasks)}
@@ -716,23 +729,26 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
                      model: str | None = None, adapter: str | None = None, order: bool = True,
                      progress: bool = True, load: Callable[[str], Sequence] | None = None,
                      planner=None, stop_when_decided: bool = False,
-                     shard: tuple[int, int] | None = None, parallel: int = 1) -> list[dict]:
+                     shard: tuple[int, int] | None = None, parallel: int = 1,
+                     rule_options: Iterable[str] | None = None) -> list[dict]:
     """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
     the given one, e.g. a plugin from `plugins.load_planner`) and run it (resumable) into `run_dir`.
     `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
     decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
     `shard` (I, N): only that part of the tasks (`shard_tasks`; shards.py merges the parts).
-    `parallel`: tasks planned at once (see `run`)."""
+    `parallel`: tasks planned at once (see `run`). `rule_options`: the options of `rules` the run
+    scores (and decides) with, recorded in its manifest (None: the rule set's defaults)."""
     if load is None:
         load = datagen.load_tasks
     all_tasks = list(load(dataset))
     tasks = all_tasks[:limit]
-    settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter)
+    settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter, rule_options)
     if shard is not None:
         tasks = shard_tasks(tasks, shard)
         settings["shard"] = f"{shard[0]}/{shard[1]}"
     if planner is None:
-        options = {"stop_when_decided": rules} if stop_when_decided and method != "oracle" else {}
+        options = {"stop_when_decided": rules, "decided_options": settings["rule_options"]} \
+            if stop_when_decided and method != "oracle" else {}
         planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
     else:
         settings["plugin"] = plugins.plugin_identity(planner)   # changed student code: resume refused

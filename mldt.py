@@ -101,7 +101,7 @@ class LLMPlanner:
                  max_tokens: int | Mapping[str, int] | None = None,
                  trailing_comma: bool = P.FULL_GOAL_TRAILING_COMMA,
                  location_order: str = P.LOCATION_ORDER, demo_dir=None,
-                 stop_when_decided: str | None = None):
+                 stop_when_decided: str | None = None, decided_options: Iterable[str] | None = None):
         if method not in PAPER_MODES:
             raise ValueError(f"unknown method {method!r}; methods are {', '.join(METHODS)}")
         if not isinstance(demos, int) or demos < 0:
@@ -113,7 +113,12 @@ class LLMPlanner:
         if stop_when_decided is not None and stop_when_decided not in sim.RULE_SETS:
             raise ValueError(f"stop_when_decided must name a rule set ({', '.join(sim.RULE_SETS)}), "
                              f"not {stop_when_decided!r}")
+        unknown = sorted(set(decided_options or ()) - set(sim.OPTIONS))
+        if unknown:
+            raise ValueError(f"decided_options: unknown rule options {unknown}; options are {', '.join(sim.OPTIONS)}")
         self.stop_when_decided = stop_when_decided
+        # the options the decided check executes with: the run's (None: the rule set's defaults)
+        self.decided_options = None if decided_options is None else sorted(decided_options)
         self.pools = METHOD_POOLS[method]
         caps = dict(MAX_TOKENS)
         if isinstance(max_tokens, int):
@@ -134,6 +139,8 @@ class LLMPlanner:
                "full_goal_trailing_comma": self.trailing_comma, "location_order": self.location_order}
         if self.stop_when_decided:
             out["stop_when_decided"] = self.stop_when_decided
+            if self.decided_options is not None:
+                out["decided_options"] = list(self.decided_options)
         if self.demos:
             out["demo_retrieval"] = {
                 "scorer": demo_store.SCORER, "tie_break": demo_store.TIE_BREAK,
@@ -243,7 +250,7 @@ class LLMPlanner:
         def decided(plan: list[str]) -> bool:
             if len(plan) >= sim.MAX_EPISODE_LENGTH:
                 return True
-            execution = sim.execute(task.scene, plan, task.goal, rules=rules)
+            execution = sim.execute(task.scene, plan, task.goal, rules=rules, options=options)
             return not execution.executable or execution.success
 
         def until(level, marker, parse, before):
@@ -258,7 +265,7 @@ class LLMPlanner:
                              earlier=tuple(earlier))
 
         context = _sha256_json(task.scene.to_graph())
-        options = sorted(sim.DEFAULT_OPTIONS[rules])
+        options = self.decided_options if self.decided_options is not None else sorted(sim.DEFAULT_OPTIONS[rules])
         # the cuts under every other option set of the rule set may be re-cut (llm.Until.earlier)
         others = [sorted(combo) for n in range(len(sim.OPTIONS) + 1)
                   for combo in itertools.combinations(sorted(sim.OPTIONS), n) if sorted(combo) != options]

@@ -23,6 +23,7 @@ from typing import Sequence
 import datagen
 import evaluate
 import pages
+import sim
 from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
 from kit import DATA_DIR, RESULTS_DIR, ROOT
 from pages import visible
@@ -58,8 +59,12 @@ def config_label(manifest: dict) -> str:
     parts.append(f"N={settings.get('demos', 0)}")
     if settings.get("grammar"):
         parts.append("grammar")
-    if settings.get("rules", "mldt") != "mldt":
-        parts.append(f"rules={settings['rules']}")
+    rules, options = evaluate.run_rules(settings)
+    if rules != "mldt":
+        parts.append(f"rules={rules}")
+    defaults = sim.DEFAULT_OPTIONS[rules]          # a row scored under older rules says so (docs/protocol-fidelity.md)
+    parts += [f"without {name}" for name in sorted(defaults - set(options))]
+    parts += [f"with {name}" for name in sorted(set(options) - defaults)]
     return ", ".join(parts)
 
 

@@ -142,10 +142,11 @@ def replay_shipped(out_root: Path = REPRODUCE_DIR, transcripts: Path = TRANSCRIP
     for name, dataset, manifest, transcript in shipped_runs(transcripts):
         settings = manifest["settings"]
         run_dir = out_root / name / dataset
+        rules, options = evaluate.run_rules(settings)
         evaluate.evaluate_dataset(
             dataset, settings["method"], replay_backend(transcript, manifest["backend"]), run_dir,
             demos=settings.get("demos", 0), grammar=settings.get("grammar", False),
-            rules=settings.get("rules", "mldt"), limit=settings.get("limit"),
+            rules=rules, rule_options=options, limit=settings.get("limit"),
             model=settings.get("model"), adapter=settings.get("adapter"), order=False, progress=progress,
             load=load, stop_when_decided=bool(manifest["planner"].get("stop_when_decided")))
         dirs.append(run_dir)
@@ -162,10 +163,12 @@ def oracle_runs(out_root: Path, progress: bool = True, load=None) -> list[Path]:
 
 
 def manifest_planner(manifest: dict):
-    """The planner a run's manifest describes: method, demos, grammar and stop_when_decided."""
+    """The planner a run's manifest describes: method, demos, grammar and stop_when_decided (deciding
+    with the run's rule options)."""
     settings, cut = manifest["settings"], manifest["planner"].get("stop_when_decided")
+    decide = {"stop_when_decided": cut, "decided_options": evaluate.run_rules(settings)[1]} if cut else {}
     return mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                             grammar=settings.get("grammar", False), **({"stop_when_decided": cut} if cut else {}))
+                             grammar=settings.get("grammar", False), **decide)
 
 
 def spot_plan(model: str = evaluate.DEFAULT_MODEL, calls: int | None = None) -> tuple:
@@ -201,10 +204,12 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
             if (name, dataset) not in shipped:
                 continue
             manifest, transcript = shipped[(name, dataset)]
-            if adapter not in backends:
-                # the shipped completions are full ones: compare them with the model's, not with loop-cut ones
-                backends[adapter] = live or evaluate.open_model(method, model, adapter, settings={"loop_stop": False})
-            checker = SpotCheck(backends[adapter], replay_backend(transcript, manifest["backend"]), calls)
+            # compare with the model under the run's runaway stop: full completions with full ones
+            opened = (adapter, "loop_stop" in manifest["backend"])
+            if opened not in backends:
+                backends[opened] = live or evaluate.open_model(method, model, adapter,
+                                                               settings={"loop_stop": opened[1]})
+            checker = SpotCheck(backends[opened], replay_backend(transcript, manifest["backend"]), calls)
             planner = manifest_planner(manifest)
             for task in list(load(dataset))[:tasks_per_dataset]:
                 checker.next_task()

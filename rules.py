@@ -78,7 +78,9 @@ PLACEMENT_CHECKS = "placement_checks"          # no put on/in a held object, no 
 UNITY = "unity"
 VH_FIXES = (CARRY_TO_NEW_ROOM, STANDUP_LEAVES_SEAT, PLACEMENT_CHECKS)
 OPTIONS = VH_FIXES + (UNITY,)
-DEFAULT_OPTIONS = {"mldt": frozenset(VH_FIXES), "vh": frozenset()}
+DEFAULT_OPTIONS = {"mldt": frozenset(OPTIONS), "vh": frozenset()}
+# What a run manifest without `rule_options` was scored with (the defaults before UNITY was on).
+LEGACY_OPTIONS = {"mldt": frozenset(VH_FIXES), "vh": frozenset()}
 
 
 class Fail(NamedTuple):

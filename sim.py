@@ -65,8 +65,8 @@ from collections.abc import Iterable, Iterator, Mapping
 from typing import NamedTuple, Union
 
 import rules
-from rules import (ARITY, DEFAULT_OPTIONS, MLDT_ACTIONS, OPTIONS, PROPERTIES, RELATIONS, ROOMS_CATEGORY, STATES,
-                   UNITY, UNSUPPORTED, VH_FIXES, State)
+from rules import (ARITY, DEFAULT_OPTIONS, LEGACY_OPTIONS, MLDT_ACTIONS, OPTIONS, PROPERTIES, RELATIONS,  # noqa: F401
+                   ROOMS_CATEGORY, STATES, UNITY, UNSUPPORTED, VH_FIXES, State)
 
 RULE_SETS = ("mldt", "vh")
 ERROR_TYPES = ("parse", "unknown_action", "unknown_object", "affordance", "missing_step", "wrong_order",

@@ -55,7 +55,8 @@ def tiny_task(index: int, dataset: str = "indistribution") -> sim.Task:
 TASKS = [tiny_task(i) for i in range(6)]
 
 
-SETTINGS = {"dataset": "indistribution", "method": "embodied", "demos": 0, "rules": "mldt", "limit": None}
+SETTINGS = {"dataset": "indistribution", "method": "embodied", "demos": 0, "rules": "mldt",
+            "rule_options": sorted(sim.DEFAULT_OPTIONS["mldt"]), "limit": None}
 
 
 def reference_backend(tasks, method="embodied", broken=()):

@@ -18,6 +18,7 @@ import pytest
 import evaluate
 import mldt
 import report
+import sim
 from conftest import SETTINGS, reference_backend, tiny_task
 
 FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
@@ -172,6 +173,14 @@ def swatches(root) -> dict:
         mark = next(e for e in key if e.tag in (SVG + "rect", SVG + "line"))
         found[key.find(SVG + "text").text] = (mark.get("stroke"), mark.get("fill") or mark.get("stroke-dasharray"))
     return found
+
+
+def test_a_row_scored_under_older_rule_options_says_so_in_its_label():
+    manifest = {"backend": {"kind": "scripted", "model": "m.gguf"}, "settings": {"demos": 3, "rules": "mldt"}}
+    assert report.config_label(manifest) == "m, N=3, without unity"            # no rule_options: legacy
+    manifest["settings"]["rule_options"] = sorted(sim.DEFAULT_OPTIONS["mldt"])
+    assert report.config_label(manifest) == "m, N=3"
+    assert report.variant("m, +a, N=0, without unity") == ("-ft without unity", ["m", "+a"])
 
 
 def test_legends_name_each_row_shortly_and_distinctly(shipped_like):
@@ -364,13 +373,11 @@ class _MismatchPlanner:
         return mldt.PlanResult(plan=["[walk] <kitchentable> (123)", "[grab] <cup> (301)"])
 
 
-def test_a_name_mismatch_is_a_record_diagnostic_and_counted_in_the_error_breakdown(monkeypatch):
-    import sim
+def test_a_name_mismatch_is_a_record_diagnostic_and_counted_in_the_error_breakdown():
     task = tiny_task(1)
-    record = evaluate.run_task(task, _MismatchPlanner(), None)       # VirtualHome's name check
+    record = evaluate.run_task(task, _MismatchPlanner(), None, options=sim.LEGACY_OPTIONS["mldt"])   # a name check
     assert (record["executable"], record["error_type"], record["name_mismatches"]) == (False, "unknown_object", [])
-    monkeypatch.setitem(sim.DEFAULT_OPTIONS, "mldt", frozenset(sim.OPTIONS))    # mldt with UNITY
-    unity = evaluate.run_task(task, _MismatchPlanner(), None)
+    unity = evaluate.run_task(task, _MismatchPlanner(), None)        # mldt's default, with UNITY: by id
     assert unity["executable"] and unity["name_mismatches"] == [[1, "cup", 301, "milk"]]
     cells = {("mismatch", "n0"): {"indistribution": {"records": [record, unity, unity]}}}
     header, rows = report.error_table(cells)

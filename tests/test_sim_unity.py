@@ -26,11 +26,12 @@ def run(plan, options, goal=None):
     return sim.execute(SCENE, plan, goal, rules="mldt", options=options)
 
 
-def test_mldt_default_has_the_checks_and_unity_waits_for_the_rescore():
-    # UNITY changes how shipped rows replay and needs completions their stores lack
-    # (docs/protocol-fidelity.md): it becomes the default when those rows are rerun.
-    assert sim.DEFAULT_OPTIONS["mldt"] == sim.ORACLE_OPTIONS == frozenset(sim.VH_FIXES)
-    assert UNITY == frozenset(rules.OPTIONS) and sim.DEFAULT_OPTIONS["vh"] == frozenset()
+def test_mldt_default_is_unity_and_older_manifests_keep_the_rules_they_were_scored_with():
+    # a shipped row whose manifest names no rule_options replays under LEGACY_OPTIONS until it is
+    # rerun (docs/protocol-fidelity.md); the oracle keeps the paper's canonical plans (no UNITY)
+    assert sim.DEFAULT_OPTIONS["mldt"] == UNITY == frozenset(rules.OPTIONS)
+    assert sim.LEGACY_OPTIONS["mldt"] == sim.ORACLE_OPTIONS == frozenset(sim.VH_FIXES)
+    assert sim.DEFAULT_OPTIONS["vh"] == sim.LEGACY_OPTIONS["vh"] == frozenset()
 
 
 def test_1_grab_from_a_container_the_plan_opened_then_closed():
