@@ -27,6 +27,7 @@ from functools import lru_cache
 from pathlib import Path
 
 from kit import DATA_DIR, DATASETS, write_atomic
+import oracle
 import sim
 from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES,
                         LAYOUT_SEED, ROOMS, SURFACE_CLASSES, TRAINING_LAYOUTS, _layout_index,
@@ -292,7 +293,7 @@ def make_record(dataset: str, seed: int, style: dict, layouts: tuple[str, ...],
     objects, edges = place_objects(rng, layout, plan)
     record = {"dataset": dataset, "layout": layout, "objects": objects, "edges": edges,
               "goal": goal, "seed": seed}
-    record["min_steps"] = sim.min_steps(task_graph(record), goal)
+    record["min_steps"] = oracle.min_steps(task_graph(record), goal)
     return record
 
 
@@ -345,7 +346,7 @@ def long_goal(rng: random.Random, record: dict) -> dict[str, int] | None:
 
 
 def composes(record: dict) -> bool:
-    """Whether the goal planned subgoal by subgoal can succeed (`sim.subgoal_plans_compose`), as
+    """Whether the goal planned subgoal by subgoal can succeed (`oracle.subgoal_plans_compose`), as
     MLDT's planners need. Only a goal object inside an appliance the goal switches on can break it,
     so only such tasks are checked."""
     goal = record["goal"]
@@ -356,7 +357,7 @@ def composes(record: dict) -> bool:
                for a, rel, b in record["edges"]):
         return True
     scene = sim.Scene.from_graph(task_graph(record), validate=False)
-    return sim.subgoal_plans_compose(scene, goal)
+    return oracle.subgoal_plans_compose(scene, goal)
 
 
 def fingerprint(record: dict) -> str:
@@ -400,7 +401,7 @@ def generate_longtasks(pools: dict[str, list[dict]]) -> list[dict]:
                 continue
             record = {k: source[k] for k in ("layout", "objects", "edges", "seed")}
             record.update(dataset="longtasks", goal=goal, source=source["id"])
-            record["min_steps"] = sim.min_steps(task_graph(record), goal)
+            record["min_steps"] = oracle.min_steps(task_graph(record), goal)
             if record["min_steps"] > LONG_MIN_STEPS and composes(record):
                 records.append(record)
     return _number(records, "longtasks")
@@ -470,11 +471,11 @@ def verify(records: list[dict]) -> list[str]:
     for record in records:
         graph = task_graph(record)
         scene = sim.Scene.from_graph(graph)
-        plan = sim.oracle_plan(scene, record["goal"])
+        plan = oracle.oracle_plan(scene, record["goal"])
         run = sim.execute(scene, plan, record["goal"], rules="mldt")
         if not run.success:
             problems.append(f"{record['id']}: oracle plan fails ({run.error_type}: {run.message})")
-        if record["min_steps"] != sim.min_steps(graph, record["goal"]):
+        if record["min_steps"] != oracle.min_steps(graph, record["goal"]):
             problems.append(f"{record['id']}: stored min_steps differs from the formula")
         if len(plan) != record["min_steps"]:
             problems.append(f"{record['id']}: oracle plan has {len(plan)} steps, "

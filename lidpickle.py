@@ -26,7 +26,7 @@ from pathlib import Path
 
 import datagen
 from kit import write_atomic
-import sim
+import oracle
 
 SAFE_GLOBALS = {("builtins", "set"), ("builtins", "frozenset"), ("__builtin__", "set"),
                 ("__builtin__", "frozenset")}
@@ -119,7 +119,7 @@ def convert(samples, stem: str, env_id: str = "1") -> list[dict]:
             task = datagen.record_to_task(record)          # the checks `mldt eval` makes of a task
         except datagen.DataError as err:
             raise LidPickleError(f"sample {pos} (task_id {task_id!r}): {err}") from None
-        record["min_steps"] = sim.min_steps(raw, task.goal)
+        record["min_steps"] = oracle.min_steps(raw, task.goal)
         records.append(record)
     return records
 

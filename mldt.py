@@ -46,6 +46,7 @@ import datagen
 import demos as demo_store
 import grammar
 import llm
+import oracle
 import prompts as P
 import sim
 from kit import METHODS  # noqa: F401  (part of this module's contract)
@@ -273,7 +274,7 @@ class OraclePlanner:
         return {"method": "oracle"}
 
     def plan(self, task, backend=None) -> PlanResult:
-        return PlanResult(plan=list(sim.oracle_plan(task.scene, task.goal)))
+        return PlanResult(plan=list(oracle.oracle_plan(task.scene, task.goal)))
 
     def reference_records(self, task, reference=None) -> list[dict]:
         return []
@@ -321,7 +322,7 @@ class Reference:
     def __init__(self, task):
         scene, self.scene = task.scene, task.scene
         self.text = P.goal_text(scene, task.goal)
-        self.everything = list(sim.oracle(scene, task.goal))
+        self.everything = list(oracle.oracle(scene, task.goal))
         self.by_unit = dict(group_subtasks(self.text, self.everything, task.task_id))
         self.steps: dict[str, tuple[str, ...]] = {}
         for sub in self.everything:

@@ -22,7 +22,7 @@ import functools
 import re
 from typing import Iterable, Sequence
 
-import sim
+import oracle
 from kit import ROOT
 
 PROMPTS_DIR = ROOT / "prompts"
@@ -278,10 +278,10 @@ def action_answer(steps: Iterable[str]) -> str:
 
 
 def subtask_line(scene, subtask) -> str:
-    """The task-level line for an oracle subtask (`sim.subtask_text`): `grab a(id:1) in b(id:2)`,
+    """The task-level line for an oracle subtask (`oracle.subtask_text`): `grab a(id:1) in b(id:2)`,
     `put a(id:1) on t(id:3)`, `switch on t(id:3)` (and `close t(id:3)`, which the paper's subtask
     filter drops: the oracle emits it only for goals outside the paper's data)."""
-    return sim.subtask_text(scene, subtask)
+    return oracle.subtask_text(scene, subtask)
 
 
 def embodied_answer(subtasks) -> str:

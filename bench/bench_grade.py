@@ -37,11 +37,11 @@ SCRATCH = evaluate.ROOT / "results" / "tmp" / "bench_grade"
 
 def write_submissions(tasks) -> dict[str, tuple[Path, str | None]]:
     import mldt
-    import sim
+    import oracle
     SCRATCH.mkdir(parents=True, exist_ok=True)
     lines: dict[str, list[str]] = {"plans": [], "react_outputs": [], "mldt_outputs": []}
     for task in tasks:
-        lines["plans"].append(json.dumps({"task_id": task.task_id, "plan": sim.oracle_plan(task.scene, task.goal)}))
+        lines["plans"].append(json.dumps({"task_id": task.task_id, "plan": oracle.oracle_plan(task.scene, task.goal)}))
         react = [answer for _, _, answer in mldt.reference_outputs(task, "react")]
         lines["react_outputs"].append(json.dumps({"task_id": task.task_id, "output": react[0]}))
         calls = [answer for _, _, answer in mldt.reference_outputs(task, "mldt")]

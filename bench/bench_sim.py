@@ -23,6 +23,7 @@ sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
 import kit  # noqa: E402
+import oracle  # noqa: E402
 import sim  # noqa: E402
 
 FIXTURES = ROOT / "tests" / "fixtures" / "virtualhome"
@@ -68,7 +69,7 @@ def bench(tasks: int, repeat: int, seed: int) -> dict:
     load_s = clock() - start
 
     start = clock()
-    plans = {"mldt": [sim.oracle_plan(sc, goal) for sc, goal in zip(scenes, goals)]}
+    plans = {"mldt": [oracle.oracle_plan(sc, goal) for sc, goal in zip(scenes, goals)]}
     oracle_s = clock() - start
     plans["vh"] = [vh_plan(sc, plan) for sc, plan in zip(scenes, plans["mldt"])]
 

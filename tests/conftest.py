@@ -21,6 +21,7 @@ import fetch
 import grade
 import llm
 import mldt
+import oracle
 import sim
 
 
@@ -49,7 +50,7 @@ def tiny_task(index: int, dataset: str = "indistribution") -> sim.Task:
     graph = {"nodes": nodes, "edges": edges}
     goal = {"on_milk_123": index + 1} if index % 2 == 0 else {"inside_milk_149": index + 1, "closed_149": 1}
     return sim.Task(task_id=f"t{index:03d}", dataset=dataset, scene=sim.Scene.from_graph(graph), goal=goal,
-                    min_steps=sim.min_steps(graph, goal), meta={})
+                    min_steps=oracle.min_steps(graph, goal), meta={})
 
 
 TASKS = [tiny_task(i) for i in range(6)]

@@ -14,6 +14,7 @@ import apartments
 import cli
 import datagen
 import lidpickle
+import oracle
 import sim
 
 ALL_SETS = datagen.DATASETS + ("train",)
@@ -202,7 +203,7 @@ def test_test_tasks_can_be_planned_subgoal_by_subgoal(records):
         for record in records[name]:
             if record["split"] == "test":
                 scene = sim.Scene.from_graph(datagen.task_graph(record), validate=False)
-                assert sim.subgoal_plans_compose(scene, record["goal"]), record["id"]
+                assert oracle.subgoal_plans_compose(scene, record["goal"]), record["id"]
 
 
 def test_composes_rejects_an_object_locked_in_a_switched_on_appliance():
@@ -332,7 +333,7 @@ def test_import_lid_converts_the_documented_structure(records, tmp_path, capsys,
         assert task.goal == record["goal"] and list(task.goal) == list(record["goal"])
         assert task.min_steps == record["min_steps"]
         assert task.scene.to_graph()["nodes"] == datagen.task_graph(record)["nodes"]
-        plan = sim.oracle_plan(task.scene, task.goal)
+        plan = oracle.oracle_plan(task.scene, task.goal)
         assert sim.execute(task.scene, plan, task.goal).success
     assert run_command("import-lid", str(path), "--env-id", "all") == 0
     assert len(datagen.load_task_file(path.with_suffix(".jsonl"))) == 6

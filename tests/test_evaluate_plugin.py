@@ -7,7 +7,7 @@ import json
 import cli
 
 PLUGIN = '''
-import sim
+import oracle
 from mldt import PlanResult
 
 
@@ -15,7 +15,7 @@ class OraclePlugin:
     name = "{name}"
 
     def plan(self, task, backend):
-        return PlanResult(plan=sim.oracle_plan(task.scene, task.goal))
+        return PlanResult(plan=oracle.oracle_plan(task.scene, task.goal))
 '''
 
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 import grade
+import oracle
 import pages
 import plugins
 import sim
@@ -27,7 +28,7 @@ WORLD = json.loads((FIXTURES / "world.json").read_text(encoding="utf-8"))
 @pytest.fixture(scope="module")
 def tasks() -> list:
     scene = sim.Scene.from_graph(WORLD["scene"])
-    return [sim.Task(t["task_id"], t["dataset"], scene, t["goal"], sim.min_steps(WORLD["scene"], t["goal"]))
+    return [sim.Task(t["task_id"], t["dataset"], scene, t["goal"], oracle.min_steps(WORLD["scene"], t["goal"]))
             for t in WORLD["tasks"]]
 
 

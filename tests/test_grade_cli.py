@@ -10,7 +10,7 @@ import pytest
 
 import datagen
 import mldt
-import sim
+import oracle
 from conftest import mldt_cli, write_lines
 
 
@@ -20,7 +20,7 @@ def tasks() -> list:
 
 
 def test_grade_prints_json_and_writes_reports(tasks, tmp_path, capsys):
-    rows = [{"task_id": t.task_id, "plan": sim.oracle_plan(t.scene, t.goal)} for t in tasks[:3]]
+    rows = [{"task_id": t.task_id, "plan": oracle.oracle_plan(t.scene, t.goal)} for t in tasks[:3]]
     sub = write_lines(tmp_path / "alice.jsonl", rows)
     assert mldt_cli(["grade", str(sub), "--dataset", "indistribution", "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
@@ -38,7 +38,7 @@ def test_grade_prints_json_and_writes_reports(tasks, tmp_path, capsys):
 def test_grade_a_folder_prints_the_leaderboard(tasks, tmp_path, capsys):
     folder = tmp_path / "class"
     folder.mkdir()
-    write_lines(folder / "bob.jsonl", [{"task_id": t.task_id, "plan": sim.oracle_plan(t.scene, t.goal)}
+    write_lines(folder / "bob.jsonl", [{"task_id": t.task_id, "plan": oracle.oracle_plan(t.scene, t.goal)}
                                        for t in tasks[:10]])
     write_lines(folder / "carol.jsonl", [{"task_id": t.task_id, "plan": []} for t in tasks])
     assert mldt_cli(["grade", str(folder), "--dataset", "indistribution"]) == 0
@@ -69,7 +69,7 @@ def test_a_folder_with_an_unreadable_file_grades_the_rest_and_exits_1(tasks, tmp
     import submission
     folder = tmp_path / "class"
     folder.mkdir()
-    write_lines(folder / "bob.jsonl", [{"task_id": tasks[0].task_id, "plan": sim.oracle_plan(tasks[0].scene, tasks[0].goal)}])
+    write_lines(folder / "bob.jsonl", [{"task_id": tasks[0].task_id, "plan": oracle.oracle_plan(tasks[0].scene, tasks[0].goal)}])
     write_lines(folder / "dave.jsonl", [])
     real_open = open
 

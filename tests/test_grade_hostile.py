@@ -12,6 +12,7 @@ import pytest
 
 import datagen
 import grade
+import oracle
 import report
 import sim
 from conftest import mldt_cli, write_lines
@@ -25,7 +26,7 @@ def tasks() -> list:
 
 
 def oracle_rows(tasks, n: int) -> list[dict]:
-    return [{"task_id": t.task_id, "plan": sim.oracle_plan(t.scene, t.goal)} for t in tasks[:n]]
+    return [{"task_id": t.task_id, "plan": oracle.oracle_plan(t.scene, t.goal)} for t in tasks[:n]]
 
 
 def test_a_huge_id_makes_its_task_invalid_instead_of_a_traceback(tasks, tmp_path, capsys):

@@ -13,6 +13,7 @@ import datagen
 import demos as D
 import llm
 import mldt
+import oracle
 import prompts as P
 import sim
 from conftest import apartment
@@ -22,7 +23,7 @@ LLM_METHODS = [m for m in mldt.METHODS if m != "oracle"]
 
 def _task(objects, goal, task_id="t-0"):
     scene = apartment(objects)
-    return sim.Task(task_id, "handmade", scene, goal, sim.min_steps(scene.to_graph(), goal), {})
+    return sim.Task(task_id, "handmade", scene, goal, oracle.min_steps(scene.to_graph(), goal), {})
 
 
 def _two_target_task():
@@ -125,7 +126,7 @@ def _assert_reference_run_succeeds(task, method, **options):
 @pytest.mark.parametrize("method", LLM_METHODS)
 def test_reference_answers_reach_the_goal_on_a_handmade_task(method):
     result = _assert_reference_run_succeeds(_two_target_task(), method)
-    assert result.plan == sim.oracle_plan(_two_target_task().scene, _two_target_task().goal)
+    assert result.plan == oracle.oracle_plan(_two_target_task().scene, _two_target_task().goal)
 
 
 @pytest.mark.parametrize("dataset", datagen.DATASETS)
@@ -162,7 +163,7 @@ def test_oracle_planner_is_the_sim_oracle():
     task = _two_target_task()
     planner = mldt.make_planner("oracle")
     result = planner.plan(task, None)
-    assert result.plan == sim.oracle_plan(task.scene, task.goal) and result.calls == 0
+    assert result.plan == oracle.oracle_plan(task.scene, task.goal) and result.calls == 0
     assert sim.execute(task.scene, result.plan, task.goal).success
     assert planner.settings() == {"method": "oracle"}
 
@@ -210,7 +211,7 @@ def test_stop_sequences_do_not_change_the_parsed_plan():
                 return super().complete(prompt, max_tokens, (), grammar)
         cut = mldt.make_planner(method).plan(task, llm.ScriptedBackend(runon))
         raw = mldt.make_planner(method).plan(task, IgnoresStops(runon))
-        assert cut.plan == raw.plan == sim.oracle_plan(task.scene, task.goal)
+        assert cut.plan == raw.plan == oracle.oracle_plan(task.scene, task.goal)
         assert any(o["truncated"] for o in raw.outputs)
 
 
@@ -289,7 +290,7 @@ def test_grammar_option_passes_a_scene_grammar_to_the_backend():
     assert seen[P.task_header().strip()] == grammar.task_grammar(
         mldt.scene_objects(task.scene, "GRABBABLE"), mldt.scene_objects(task.scene, "places"),
         mldt.scene_objects(task.scene, "HAS_SWITCH"))
-    assert result.plan == sim.oracle_plan(task.scene, task.goal)
+    assert result.plan == oracle.oracle_plan(task.scene, task.goal)
     assert mldt.make_planner("react", grammar=True).settings()["grammar"] is True
 
 

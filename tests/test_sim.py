@@ -4,6 +4,7 @@ import random
 
 import pytest
 
+import oracle
 import sim
 from conftest import make_graph, make_goal, small_graph
 
@@ -187,7 +188,7 @@ def test_unknown_id_is_unknown_object_and_a_name_mismatch_only_under_vh(scene):
     r = sim.execute(scene, plan, options=sim.OPTIONS)    # mldt + UNITY: by id alone, as the paper's code
     assert r.executable and r.name_mismatches == [(1, "apple", 20, "plate")]
     assert sim.check_goal(r, {"holds_plate_3": 1}) == {"holds_plate_3": (1, 1)}
-    r = sim.execute(scene, plan, options=sim.ORACLE_OPTIONS)
+    r = sim.execute(scene, plan, options=oracle.ORACLE_OPTIONS)
     assert r.error_type == "unknown_object" and r.failed_step == 1
 
 
@@ -241,7 +242,7 @@ def test_bad_goal_key():
 
 def test_goal_groups_follow_first_appearance():
     goal = {"closed_150": 1, "turnon_150": 1, "on_milk_123": 2, "inside_poundcake_150": 3, "on_x_9": 0}
-    assert sim.goal_groups(goal) == [{"closed_150": 1, "turnon_150": 1, "inside_poundcake_150": 3},
+    assert oracle.goal_groups(goal) == [{"closed_150": 1, "turnon_150": 1, "inside_poundcake_150": 3},
                                      {"on_milk_123": 2}]
 
 
@@ -254,7 +255,7 @@ def test_oracle_prefers_instances_outside_containers_and_gives_subtasks(scene):
     graph["edges"] += [{"from_id": 40, "relation_type": "INSIDE", "to_id": 2},
                        {"from_id": 40, "relation_type": "ON", "to_id": 14}]
     scene = sim.Scene.from_graph(graph)
-    subtasks = sim.oracle(scene, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
+    subtasks = oracle.oracle(scene, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
     assert [(s.kind, s.obj, s.place, s.relation) for s in subtasks] == [
         ("grab", 40, 2, None), ("put", 40, 12, "in"), ("grab", 21, 11, None), ("put", 21, 12, "in"),
         ("switchon", None, 12, None)]
@@ -262,29 +263,29 @@ def test_oracle_prefers_instances_outside_containers_and_gives_subtasks(scene):
     assert subtasks[2].steps == ("[walk] <fridge> (11)", "[open] <fridge> (11)", "[grab] <chicken> (21)",
                                  "[close] <fridge> (11)")
     assert subtasks[4].steps == ("[switchon] <microwave> (12)",)
-    assert sim.subtask_text(scene, subtasks[2]) == "grab chicken(id:21) in fridge(id:11)"
-    assert sim.subtask_text(scene, subtasks[1]) == "put chicken(id:40) in microwave(id:12)"
-    assert sim.subtask_text(scene, subtasks[4]) == "switch on microwave(id:12)"
-    plan = sim.oracle_plan(scene, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
-    assert len(plan) == 15 == sim.min_steps(graph, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
+    assert oracle.subtask_text(scene, subtasks[2]) == "grab chicken(id:21) in fridge(id:11)"
+    assert oracle.subtask_text(scene, subtasks[1]) == "put chicken(id:40) in microwave(id:12)"
+    assert oracle.subtask_text(scene, subtasks[4]) == "switch on microwave(id:12)"
+    plan = oracle.oracle_plan(scene, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
+    assert len(plan) == 15 == oracle.min_steps(graph, {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 2})
 
 
 def test_oracle_skips_instances_already_at_target_and_met_goals(scene):
-    assert sim.oracle_plan(scene, {"on_plate_14": 1}) == []
-    plan = sim.oracle_plan(scene, {"on_wineglass_14": 1, "on_plate_10": 1})
+    assert oracle.oracle_plan(scene, {"on_plate_14": 1}) == []
+    plan = oracle.oracle_plan(scene, {"on_wineglass_14": 1, "on_plate_10": 1})
     assert plan == ["[walk] <livingroom> (2)", "[grab] <plate> (20)", "[walk] <kitchentable> (10)",
                     "[putback] <plate> (20) <kitchentable> (10)"]
 
 
 def test_oracle_rejects_what_it_cannot_plan(scene):
     with pytest.raises(sim.OracleError, match="only 1"):
-        sim.oracle(scene, {"on_plate_10": 2})
+        oracle.oracle(scene, {"on_plate_10": 2})
     with pytest.raises(sim.OracleError, match="putin"):
-        sim.oracle(scene, {"inside_plate_13": 1})
+        oracle.oracle(scene, {"inside_plate_13": 1})
     with pytest.raises(sim.OracleError, match="holds"):
-        sim.oracle(scene, {"holds_plate_3": 1})
+        oracle.oracle(scene, {"holds_plate_3": 1})
     with pytest.raises(sim.OracleError, match="not in the scene"):
-        sim.oracle(scene, {"on_plate_777": 1})
+        oracle.oracle(scene, {"on_plate_777": 1})
 
 
 def test_oracle_handles_appliances_holding_each_others_objects():
@@ -296,10 +297,10 @@ def test_oracle_handles_appliances_holding_each_others_objects():
     scene = sim.Scene.from_graph(graph)
     goal = {"closed_12": 1, "turnon_12": 1, "inside_chicken_12": 1, "closed_11": 1, "turnon_11": 1,
             "inside_cupcake_11": 1}
-    plan = sim.oracle_plan(scene, goal)
+    plan = oracle.oracle_plan(scene, goal)
     assert sim.execute(scene, plan, goal).success
     assert len(plan) == 19          # one switch-on waits until its cupcake is out, and needs a walk
-    assert sim.min_steps(graph, goal) == 18
+    assert oracle.min_steps(graph, goal) == 18
 
 
 def test_oracle_on_generated_tasks_succeeds_and_per_subgoal_plans_concatenate():
@@ -308,15 +309,15 @@ def test_oracle_on_generated_tasks_succeeds_and_per_subgoal_plans_concatenate():
         graph = make_graph(rng)
         scene = sim.Scene.from_graph(graph)
         goal = make_goal(rng, graph)
-        plan = sim.oracle_plan(scene, goal)
+        plan = oracle.oracle_plan(scene, goal)
         result = sim.execute(scene, plan, goal)
         assert result.success, (goal, plan, result.message)
         assert result.steps_run == len(plan)   # no wasted steps: the last one reaches the goal
-        groups = sim.goal_groups(goal)
-        per_group = [sim.oracle(scene, group) for group in groups]
+        groups = oracle.goal_groups(goal)
+        per_group = [oracle.oracle(scene, group) for group in groups]
         concatenated = [s for subs in per_group for sub in subs for s in sub.steps]
-        composed = sim.execute(scene, concatenated, goal, options=sim.ORACLE_OPTIONS)
-        assert composed.success == sim.subgoal_plans_compose(scene, goal)
+        composed = sim.execute(scene, concatenated, goal, options=oracle.ORACLE_OPTIONS)
+        assert composed.success == oracle.subgoal_plans_compose(scene, goal)
         assert sim.execute(scene, concatenated, goal, options=sim.OPTIONS).success   # Unity opens it when on
         switched_before = set()     # appliances an earlier subgoal switches on
         conflict = False
@@ -353,28 +354,28 @@ def test_min_steps_agrees_with_oracle_where_formula_assumptions_hold():
         if not _formula_assumptions_hold(scene, graph, goal):
             continue
         checked += 1
-        assert len(sim.oracle_plan(scene, goal)) == sim.min_steps(graph, goal), goal
+        assert len(oracle.oracle_plan(scene, goal)) == oracle.min_steps(graph, goal), goal
     assert checked >= 30
 
 
 def test_min_steps_formula_by_hand_counts():
     graph = small_graph()
     # plate and wineglass are ON (outside), cupcake INSIDE the cabinet, chicken INSIDE the fridge
-    assert sim.min_steps(graph, {"on_plate_10": 1}) == 4
-    assert sim.min_steps(graph, {"on_cupcake_10": 1}) == 6
-    assert sim.min_steps(graph, {"inside_plate_12": 1, "closed_12": 1, "turnon_12": 1}) == 7
-    assert sim.min_steps(graph, {"inside_chicken_12": 3}) == 24
-    assert sim.min_steps(graph, {"on_wineglass_13": 0, "turnon_12": 0}) == 0
-    assert sim.min_steps(sim.Scene.from_graph(graph), {"on_cupcake_10": 2}) == 12
+    assert oracle.min_steps(graph, {"on_plate_10": 1}) == 4
+    assert oracle.min_steps(graph, {"on_cupcake_10": 1}) == 6
+    assert oracle.min_steps(graph, {"inside_plate_12": 1, "closed_12": 1, "turnon_12": 1}) == 7
+    assert oracle.min_steps(graph, {"inside_chicken_12": 3}) == 24
+    assert oracle.min_steps(graph, {"on_wineglass_13": 0, "turnon_12": 0}) == 0
+    assert oracle.min_steps(sim.Scene.from_graph(graph), {"on_cupcake_10": 2}) == 12
 
 
 def test_min_steps_depends_on_edge_order():
     graph = small_graph()     # the plate: INSIDE room, ON table -> "outside"; reversed -> "inside"
-    assert sim.min_steps(graph, {"on_plate_10": 1}) == 4
+    assert oracle.min_steps(graph, {"on_plate_10": 1}) == 4
     plate_edges = [e for e in graph["edges"] if e["from_id"] == 20 and e["relation_type"] != "CLOSE"]
     others = [e for e in graph["edges"] if e not in plate_edges]
     graph["edges"] = others + plate_edges[::-1]
-    assert sim.min_steps(graph, {"on_plate_10": 1}) == 6
+    assert oracle.min_steps(graph, {"on_plate_10": 1}) == 6
 
 
 def test_task_is_a_frozen_value(scene):
@@ -405,4 +406,4 @@ def test_final_scene_and_check_goal_on_an_execution(scene):
     assert sim.check_goal(result, {"on_plate_13": 1}) == {"on_plate_13": (1, 1)}
     after = result.final_scene()
     assert after.location_of(20) == 1 and after.targets(20, "ON") == (13,)
-    assert sim.oracle_plan(after, {"on_plate_13": 1}) == []
+    assert oracle.oracle_plan(after, {"on_plate_13": 1}) == []

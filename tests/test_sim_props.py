@@ -8,6 +8,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 import datagen
+import oracle
 import sim
 from rules import ARITY
 from conftest import make_graph, make_goal
@@ -109,7 +110,7 @@ def _draw_step(data, scene, state, rules):
     return [line]
 
 
-CONFIGURATIONS = [("mldt", None), ("vh", None), ("vh", sim.VH_FIXES), ("mldt", sim.ORACLE_OPTIONS)]
+CONFIGURATIONS = [("mldt", None), ("vh", None), ("vh", sim.VH_FIXES), ("mldt", oracle.ORACLE_OPTIONS)]
 
 
 @SETTINGS
@@ -171,7 +172,7 @@ def test_oracle_plans_succeed_and_goal_status_is_consistent(seed):
     graph = make_graph(rng)
     scene = sim.Scene.from_graph(graph)
     goal = make_goal(rng, graph)
-    plan = sim.oracle_plan(scene, goal)
+    plan = oracle.oracle_plan(scene, goal)
     result = sim.execute(scene, plan, goal)
     assert result.success and result.executable and result.gcr == 1.0
     assert result.goal_status == sim.check_goal(result.final_graph(), goal)
@@ -179,7 +180,7 @@ def test_oracle_plans_succeed_and_goal_status_is_consistent(seed):
     # a truncated oracle plan never succeeds: the oracle wastes no step
     if plan:
         assert not sim.execute(scene, plan[:-1], goal).success
-    assert sim.oracle_plan(scene, goal) == plan                          # deterministic
+    assert oracle.oracle_plan(scene, goal) == plan                          # deterministic
 
 
 TASK_SCENES = [t.scene for t in datagen.load_tasks("indistribution")[:10]]

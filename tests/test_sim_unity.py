@@ -2,12 +2,13 @@
 (issue 32, defect 11), each pinned by a plan of the shape the paper's successful demonstrations have.
 The scene is conftest.small_graph plus a second chicken (40) in the fridge (11)."""
 import datagen
+import oracle
 import rules
 import sim
 from conftest import DEFECT_11, small_graph
 
-OLD = sim.ORACLE_OPTIONS - {rules.PLACEMENT_CHECKS}       # mldt before the relaxations and the checks
-UNITY = sim.ORACLE_OPTIONS | {rules.UNITY}
+OLD = oracle.ORACLE_OPTIONS - {rules.PLACEMENT_CHECKS}       # mldt before the relaxations and the checks
+UNITY = oracle.ORACLE_OPTIONS | {rules.UNITY}
 
 
 def _scene():
@@ -29,7 +30,7 @@ def run(plan, options, goal=None):
 def test_mldt_default_has_the_checks_and_unity_waits_for_the_rescore():
     # UNITY changes how shipped rows replay and needs completions their stores lack
     # (docs/protocol-fidelity.md): it becomes the default when those rows are rerun.
-    assert sim.DEFAULT_OPTIONS["mldt"] == sim.ORACLE_OPTIONS == frozenset(sim.VH_FIXES)
+    assert sim.DEFAULT_OPTIONS["mldt"] == oracle.ORACLE_OPTIONS == frozenset(sim.VH_FIXES)
     assert UNITY == frozenset(rules.OPTIONS) and sim.DEFAULT_OPTIONS["vh"] == frozenset()
 
 
@@ -122,10 +123,10 @@ def test_with_unity_as_the_default_the_reference_answers_and_oracle_plans_still_
     import mldt
     tasks = datagen.load_tasks("train", "train")[:10] + [
         t for d in datagen.DATASETS for t in datagen.load_tasks(d)[:10]]
-    before = {t.task_id: sim.oracle_plan(t.scene, t.goal) for t in tasks}
+    before = {t.task_id: oracle.oracle_plan(t.scene, t.goal) for t in tasks}
     monkeypatch.setitem(sim.DEFAULT_OPTIONS, "mldt", UNITY)
     for task in tasks:
-        assert sim.oracle_plan(task.scene, task.goal) == before[task.task_id]
+        assert oracle.oracle_plan(task.scene, task.goal) == before[task.task_id]
         assert sim.execute(task.scene, before[task.task_id], task.goal).success
         for method in ("embodied", "react", "mldt", "mldt-goal", "mldt-task"):
             references = mldt.reference_outputs(task, method)

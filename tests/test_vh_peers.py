@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 import datagen
+import oracle
 import sim
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -101,7 +102,7 @@ def test_differential_oracle_and_random_plans_on_the_kits_scenes(peers, peer):
     rng = random.Random(35)
     tasks = datagen.load_tasks("indistribution")[:8] + datagen.load_tasks("longtasks")[:2]
     for task in tasks:
-        for plan in (sim.oracle_plan(task.scene, task.goal), _random_plan(rng, task.scene)):
+        for plan in (oracle.oracle_plan(task.scene, task.goal), _random_plan(rng, task.scene)):
             assert _differences(task.scene, plan, peer) is None, (task.task_id, plan)
 
 
