@@ -10,9 +10,10 @@
   VirtualHome), and the oracle never does it: when a group must take an object out of an appliance
   an earlier group switches on, other group orders are tried, and as a last resort those switch-ons
   move to the end of the plan. `subgoal_plans_compose` says whether per-subgoal oracle plans, each
-  planned alone, concatenate to a success under ORACLE_OPTIONS (false exactly in that case). `min_steps` is the paper's complexity formula (mldt-protocol 7.5); the oracle plan
-  has that length whenever the formula's assumptions hold (containers start closed, no instance at its
-  target or inside a switchable appliance, every switched-on target also receives an object).
+  planned alone, concatenate to a success under ORACLE_OPTIONS (false exactly in that case).
+* `min_steps` is the paper's complexity formula (mldt-protocol 7.5); the oracle plan has that length
+  whenever the formula's assumptions hold (containers start closed, no instance at its target or
+  inside a switchable appliance, every switched-on target also receives an object).
 
 `sim.OracleError` when no plan exists: too few free instances, a putin target that cannot be opened, a
 goal kind other than on/inside/closed/turnon.

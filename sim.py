@@ -12,7 +12,7 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   returns a `ScriptError`; it never raises and runs in linear time. Lines over 500 characters are
   parse errors; ids are `\\d` digits as in VirtualHome's regex, so Arabic-Indic and fullwidth ones count.
 * `execute(scene, plan, goal, rules)` runs a plan under one of two rule sets (the per-action rules are
-  in `rules.py`, whose docstring lists every relaxation and bug fix):
+  in `actions.py`; `rules.py`'s docstring lists every relaxation and bug fix):
   - `mldt` (default): what the paper's numbers mean, VirtualHome's rules with the relaxations the
     paper's Unity runs imply; only the 7 MLDT actions (+ `find` = walk); any failed step ends the plan
     as not executable;
@@ -49,6 +49,7 @@ from dataclasses import dataclass, field
 from collections.abc import Iterable, Iterator, Mapping
 from typing import NamedTuple, Union
 
+import actions
 import rules
 from rules import (ARITY, DEFAULT_OPTIONS, MLDT_ACTIONS, OPTIONS, PROPERTIES, RELATIONS, ROOMS_CATEGORY, STATES,
                    UNITY, UNSUPPORTED, VH_FIXES, State)
@@ -612,7 +613,7 @@ def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list 
             if mismatches is not None:
                 mismatches.append((i, name, nid, cls))
         ids.append(nid)
-    fn = rules.ACTIONS[action]
+    fn = actions.ACTIONS[action]
     fail = fn(st, ids, mldt)
     if fail is None:
         done.append((fn, ids))
