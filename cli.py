@@ -12,7 +12,7 @@ import os
 import select
 import sys
 
-COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "evaluate", "shards", "reproduce", "corpus", "tune", "grade"]
+COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "eval_cli", "shards", "reproduce", "corpus", "tune", "grade"]
 
 
 def build_parser() -> argparse.ArgumentParser:

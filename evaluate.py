@@ -1,4 +1,4 @@
-"""Runs, records, resume and metrics: the only module that loops over the tasks of a run.
+"""Runs, records and resume: the only module that loops over the tasks of a run.
 
 A run is one dataset x method x model (x adapter x demos) in its own directory:
 
@@ -11,21 +11,14 @@ stopped: finished task ids are skipped, a torn last line (a write cut short) is 
 and a run directory whose manifest disagrees with the new settings is refused, naming every setting
 that differs. Only the timings in a record (`NON_DETERMINISTIC`) vary between runs (`comparable()`).
 
-Metrics follow the paper's `interactive_evaluation.py`: SR = successes / tasks, Exe = executable /
-tasks, where an empty plan is executable (and unsuccessful) and a plan that reaches the goal early
-stops there. Pooled numbers are over all records given (all four sets: 400 tasks, multiples of 0.25).
-Beyond the paper: goal-condition recall (micro-averaged, as the Embodied Agent Interface does), the
-error breakdown, SR by min-step bins, and mean LLM calls, tokens and seconds per task.
-
 A `PromptTooLong` from the backend has no counterpart in the paper: the task is recorded as not
 executable and unsuccessful with error type `prompt_too_long` and an empty plan, and the run goes on.
 
-Commands (`register`): `mldt eval`.
+The metrics of records are in metrics.py; the `mldt eval` command is in eval_cli.py.
 """
 from __future__ import annotations
 
 import json
-import math
 import os
 import subprocess
 import sys
@@ -40,9 +33,8 @@ import llm
 import mldt
 import plugins
 import sim
-from datagen import DataError
-from grammar import GrammarError
-from kit import DATASETS, METHODS, RESULTS_DIR, ROOT, sha256_text, write_atomic
+from kit import DATASETS  # noqa: F401  (part of this module's contract)
+from kit import RESULTS_DIR, ROOT, sha256_text, write_atomic
 from llm import PromptTooLong
 
 RUNS_DIR = RESULTS_DIR / "runs"
@@ -54,9 +46,6 @@ VOLATILE = frozenset({"created", "git_commit", "settings.limit"})
 # Fields of a record that differ between identical runs.
 NON_DETERMINISTIC = ("seconds", "llm_seconds", "exec_seconds", "kit_seconds")
 PROMPT_TOO_LONG = "prompt_too_long"
-# Figure 7 bins over min-steps (lower bound inclusive). The paper bins action steps too; these edges
-# cover our four sets: the three LID-like sets mostly below 40, LongTasks above 60 by construction.
-MIN_STEP_BINS = (0, 10, 20, 30, 40, 60, 80, 100)
 
 
 class RunError(Exception):
@@ -541,68 +530,6 @@ def format_duration(seconds: float) -> str:
     return f"{hours}h{rest // 60:02d}m" if hours else f"{rest // 60}m{rest % 60:02d}s"
 
 
-# ----------------------------------------------------------------------------- metrics
-
-def percent(part: int, whole: int) -> float:
-    return 100.0 * part / whole if whole else float("nan")
-
-
-def metrics(records: Sequence[dict]) -> dict:
-    """SR and Exe (percent, the paper's definitions), goal-condition recall (micro and per-task mean),
-    the error breakdown (tasks per error type), runaway tasks (a completion that ran to its token cap,
-    finish_reason "length"), loop-stopped tasks (a completion the runaway stop ended, "loop"), executable tasks whose plan is empty, and means of calls, tokens and
-    seconds per task."""
-    n = len(records)
-    met = sum(min(m, r) for rec in records for m, r in rec["goal_status"].values())
-    required = sum(r for rec in records for _, r in rec["goal_status"].values())
-    errors: dict[str, int] = {}
-    for rec in records:
-        if not rec["executable"]:
-            errors[rec["error_type"] or "unknown"] = errors.get(rec["error_type"] or "unknown", 0) + 1
-    mean = (lambda key: sum(float(rec.get(key) or 0) for rec in records) / n) if n else (lambda key: float("nan"))
-    return {"n": n, "success": sum(bool(r["success"]) for r in records),
-            "executable": sum(bool(r["executable"]) for r in records),
-            "sr": percent(sum(bool(r["success"]) for r in records), n),
-            "exe": percent(sum(bool(r["executable"]) for r in records), n),
-            "gcr": percent(met, required) if required else float("nan"),
-            "gcr_mean": 100.0 * mean("gcr") if n else float("nan"),
-            "errors": dict(sorted(errors.items())),
-            "runaway": sum(any(o.get("finish_reason") == "length" for o in r.get("outputs", [])) for r in records),
-            "loops": sum(any(o.get("finish_reason") == "loop" for o in r.get("outputs", [])) for r in records),
-            "name_mismatches": sum(bool(r.get("name_mismatches")) for r in records),
-            "empty_plans": sum(bool(r["executable"]) and r.get("plan") == [] for r in records),
-            "calls": mean("calls"), "tokens_in": mean("tokens_in"), "tokens_out": mean("tokens_out"),
-            "seconds": mean("seconds"), "llm_seconds": mean("llm_seconds"),
-            "kit_seconds": mean("kit_seconds")}
-
-
-def bin_label(low: int, high: int | None) -> str:
-    return f"{low}+" if high is None else f"{low}-{high - 1}"
-
-
-def min_step_bins(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[tuple[str, int, list[dict]]]:
-    """(label, lower bound, records) per min-step bin (`edges` are inclusive lower bounds), empty
-    bins left out: the one binning of evaluation (Figure 7) and grading."""
-    bins = []
-    for i, low in enumerate(edges):
-        high = edges[i + 1] if i + 1 < len(edges) else None
-        inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
-        if inside:
-            bins.append((bin_label(low, high), low, inside))
-    return bins
-
-
-def sr_by_min_steps(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[dict]:
-    """SR per min-step bin; empty bins are left out."""
-    return [{"bin": label, "low": low, "n": len(inside),
-             "sr": percent(sum(bool(r["success"]) for r in inside), len(inside))}
-            for label, low, inside in min_step_bins(records, edges)]
-
-
-def fmt(value: float, digits: int = 2) -> str:
-    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
-
-
 # ----------------------------------------------------------------------------- task order
 
 class _FirstPrompt(Exception):
@@ -739,90 +666,3 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
                label=f"{dataset}/{method}", parallel=parallel)
-
-
-def summary_line(label: str, records: Sequence[dict]) -> str:
-    m = metrics(records)
-    return (f"{label}: SR {fmt(m['sr'])} %, Exe {fmt(m['exe'])} %, GCR {fmt(m['gcr'])} % "
-            f"over {m['n']} tasks; {fmt(m['calls'])} calls, {fmt(m['seconds'], 2)} s per task")
-
-
-# ----------------------------------------------------------------------------- commands
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser("eval", help="evaluate a method on test sets (resumable runs)",
-                              description="Plan every task of a test set, execute the plans, and write "
-                              "one record per task to <run>/records.jsonl (resumable).")
-    p.add_argument("--dataset", required=True, choices=DATASETS + ("all",))
-    which = p.add_mutually_exclusive_group(required=True)
-    which.add_argument("--method", choices=METHODS)
-    which.add_argument("--planner", metavar="FILE.py:Class|module:Class",
-                       help="a planner plugin; this IMPORTS AND RUNS that code with your rights "
-                            "(see docs/grading.md: run students' code in a throwaway container or account)")
-    p.add_argument("--model", help=f"a model alias, a .gguf path or an http(s):// URL (default {DEFAULT_MODEL}); "
-                                   "with --replay, it picks one backend of a file that recorded several")
-    p.add_argument("--adapter", help="LoRA adapter (.gguf)")
-    p.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (N)")
-    p.add_argument("--limit", type=int, help="only the first K tasks (by task id); may grow on resume")
-    p.add_argument("--grammar", action="store_true", help="grammar-constrained decoding")
-    p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules")
-    p.add_argument("--stop-when-decided", action="store_true",
-                   help="stop generating once the executor's outcome is decided: the same SR, Exe, "
-                        "GCR and errors for a fraction of the calls and tokens (mldt.py)")
-    p.add_argument("--run", dest="run_dir", type=Path,
-                   help="run directory (with --dataset all: one subfolder per set)")
-    p.add_argument("--replay", help="replay completions from this transcript file instead of a model")
-    p.add_argument("--no-order", action="store_true", help="keep task-id order (no KV-cache ordering)")
-    p.add_argument("--shard", metavar="I/N", help="only shard I of N of the tasks (every N-th task by id, "
-                   "from the I-th), so that N machines share a row; `mldt merge` joins the N run directories")
-    p.add_argument("--parallel", type=int, default=1, metavar="K",
-                   help="plan K tasks at once; a local model decodes their calls together in one batch "
-                        "(the same records as K=1, in the same order)")
-    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
-                   help="a backend setting, e.g. repeat_penalty=1.1 (the paper's) or threads=2; those that "
-                        "change the answers are recorded in the run's manifest, so a run made without them "
-                        "refuses them")
-    p.set_defaults(run=cmd_eval)
-
-
-def cmd_eval(args) -> int:
-    if args.demos < 0 or (args.limit is not None and args.limit < 1) or args.parallel < 1:
-        print("error: --demos must be >= 0, --limit >= 1 and --parallel >= 1", file=sys.stderr)
-        return 2
-    datasets = DATASETS if args.dataset == "all" else (args.dataset,)
-    planner = None
-    if args.planner:
-        try:
-            planner = plugins.load_planner(args.planner)
-        except plugins.PlannerLoadError as err:
-            print(f"error: {err}", file=sys.stderr)
-            return 2
-        args.method = f"plugin-{planner.name}"
-    name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
-                    replay=bool(args.replay))
-    try:
-        shard = parse_shard(args.shard) if args.shard else None
-        if shard is not None and args.run_dir is None:
-            name += f"-shard{shard[0]}of{shard[1]}"
-        backend = open_model(args.method, args.model, args.adapter, args.replay, backends.parse_settings(args.set),
-                             parallel=args.parallel)
-        everything = []
-        for dataset in datasets:
-            if args.run_dir is None:
-                run_dir = RUNS_DIR / name / dataset
-            else:
-                run_dir = args.run_dir / dataset if args.dataset == "all" else args.run_dir
-            records = evaluate_dataset(dataset, args.method, backend, run_dir, demos=args.demos,
-                                       grammar=args.grammar, rules=args.rules, limit=args.limit,
-                                       model=args.model, adapter=args.adapter, planner=planner,
-                                       stop_when_decided=args.stop_when_decided, shard=shard,
-                                       parallel=args.parallel,
-                                       order=not (args.no_order or args.planner))  # plugin code runs once
-            everything += records
-            print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
-        if len(datasets) > 1:
-            print(summary_line(f"pooled/{args.method}", everything))
-    except (RunError, llm.LLMError, GrammarError, DataError, OSError) as err:   # a missing model, corrupt data...
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    return 0

@@ -7,7 +7,7 @@
 
 Each task gets executable, success, goal-condition recall, the first failing step with its error type
 and message, and the unmet goal predicates; the summary gives SR, Exe and GCR overall, by dataset
-and by min-step bin (evaluate.py's metrics, so grades and runs agree). Reports are JSON and Markdown,
+and by min-step bin (metrics.py, so grades and runs agree). Reports are JSON and Markdown,
 byte-identical for the same submission: sorted keys, no timestamps, the file named by its file name.
 `mldt grade DIR/` grades every `*.jsonl` in a folder and writes a leaderboard (Markdown, CSV, HTML)
 ranked by SR, then Exe. `mldt export` writes the tasks and their prompts for planning outside the kit.
@@ -36,7 +36,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import datagen
-import evaluate
+import metrics
 import mldt
 import pages
 import prompts
@@ -185,9 +185,9 @@ def _finite(value: Any) -> Any:
 
 
 def summary_row(records: Sequence[dict]) -> dict:
-    """SR, Exe and GCR (evaluate.py's definitions, percent) plus how many tasks were graded,
+    """SR, Exe and GCR (metrics.py's definitions, percent) plus how many tasks were graded,
     missing or invalid, and tasks per error type."""
-    m = evaluate.metrics(records)
+    m = metrics.metrics(records)
     row = {k: _finite(m[k]) for k in ("n", "success", "executable", "sr", "exe", "gcr", "gcr_mean")}
     row["errors"] = m["errors"]
     for status in ("graded", "missing", "invalid"):
@@ -197,7 +197,7 @@ def summary_row(records: Sequence[dict]) -> dict:
 
 def summarize(records: Sequence[dict]) -> dict:
     datasets = list(dict.fromkeys(r["dataset"] for r in records))
-    bins = [{"bin": label, **summary_row(inside)} for label, _, inside in evaluate.min_step_bins(records)]
+    bins = [{"bin": label, **summary_row(inside)} for label, _, inside in metrics.min_step_bins(records)]
     return {"overall": summary_row(records),
             "by_dataset": {d: summary_row([r for r in records if r["dataset"] == d]) for d in datasets},
             "by_min_steps": bins}

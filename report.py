@@ -23,8 +23,9 @@ from typing import Sequence
 import datagen
 import evaluate
 import pages
-from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
+from evaluate import DATASETS
 from kit import DATA_DIR, RESULTS_DIR, ROOT
+from metrics import MIN_STEP_BINS, bin_label, fmt, metrics, percent, sr_by_min_steps
 from pages import visible
 
 REPORT_DIR = RESULTS_DIR / "report"
@@ -193,9 +194,9 @@ def error_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     for key in ordered_keys(cells):
         m = metrics(pooled(cells, key))
         rows.append([key[0], key[1], str(m["n"]), fmt(m["exe"]),
-                     fmt(evaluate.percent(m["empty_plans"], m["n"])), fmt(evaluate.percent(m["runaway"], m["n"])),
-                     fmt(evaluate.percent(m["loops"], m["n"])), str(m["name_mismatches"])]
-                    + [fmt(evaluate.percent(m["errors"].get(t, 0), m["n"])) for t in types])
+                     fmt(percent(m["empty_plans"], m["n"])), fmt(percent(m["runaway"], m["n"])),
+                     fmt(percent(m["loops"], m["n"])), str(m["name_mismatches"])]
+                    + [fmt(percent(m["errors"].get(t, 0), m["n"])) for t in types])
     return header, rows
 
 
@@ -213,7 +214,7 @@ def cost_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 
 def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     bins = [b["bin"] for b in sr_by_min_steps([{"min_steps": lo, "success": False}
-                                              for lo in evaluate.MIN_STEP_BINS])]
+                                              for lo in MIN_STEP_BINS])]
     header = ["method", "configuration"] + [f"SR % steps {b}" for b in bins]
     rows = []
     for key in ordered_keys(cells):
@@ -547,8 +548,8 @@ def figure6(cells: dict) -> str:
 def figure7(cells: dict) -> str:
     """SR lines over the min-step bins, the oracle as a reference line; under each bin the tasks in it
     (the most any row has there: a row that covers fewer tasks says so in the legend)."""
-    edges = evaluate.MIN_STEP_BINS
-    labels = [evaluate.bin_label(lo, edges[i + 1] if i + 1 < len(edges) else None) for i, lo in enumerate(edges)]
+    edges = MIN_STEP_BINS
+    labels = [bin_label(lo, edges[i + 1] if i + 1 < len(edges) else None) for i, lo in enumerate(edges)]
     found = {k: {b["bin"]: b for b in sr_by_min_steps(pooled(cells, k))} for k in cells}
     used = sorted({b for k in cells for b in found[k]}, key=labels.index)
     counts = [f"n={max(found[k][b]['n'] for k in cells if b in found[k])}" for b in used]
@@ -663,7 +664,7 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
          "Hatched bars are the paper's numbers (Table 3, GPT-3.5 and GPT-4 with N=3 demos)."),
         ("fig6", figure6(cells), ONLY_A_FIGURE + " (The paper's Fig. 6.)"),
         ("fig7", figure7(cells), ONLY_A_FIGURE + " (The paper's Fig. 7 bins action steps; our bins are "
-         f"min-steps with lower bounds {', '.join(map(str, evaluate.MIN_STEP_BINS))}; empty bins are left out.)"),
+         f"min-steps with lower bounds {', '.join(map(str, MIN_STEP_BINS))}; empty bins are left out.)"),
         ("fig8", figure8(cells), ONLY_A_FIGURE + " (The paper's Fig. 8.)"),
     ]
     for name, _, (header, rows), _ in tables:
@@ -713,4 +714,4 @@ def render_html(tables, figures, runs, paper: dict, spot_check: dict | None) -> 
 
 def spot_check_line(check: dict) -> str:
     return (f"{check['matched']}/{check['compared']} live completions match the shipped transcripts "
-            f"byte for byte ({fmt(evaluate.percent(check['matched'], check['compared']), 1)} %)")
+            f"byte for byte ({fmt(percent(check['matched'], check['compared']), 1)} %)")

@@ -17,6 +17,7 @@ from typing import Sequence
 
 import evaluate
 from evaluate import MANIFEST, RECORDS, RunError
+import metrics
 
 
 def merge(out_dir: Path, shard_dirs: Sequence[Path]) -> list[dict]:
@@ -72,5 +73,5 @@ def cmd_merge(args) -> int:
     except (RunError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    print(evaluate.summary_line(f"merged {len(args.shards)} shards", records) + f"\n  records: {args.out / RECORDS}")
+    print(metrics.summary_line(f"merged {len(args.shards)} shards", records) + f"\n  records: {args.out / RECORDS}")
     return 0

@@ -34,6 +34,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import evaluate  # noqa: E402
 from llm_batch import common_prefix  # noqa: E402
+import metrics  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench" / "eval.json"
 OUT_REQUESTS = evaluate.ROOT / "results" / "bench" / "eval_requests.json"
@@ -55,7 +56,7 @@ def dataset_row(records: list[dict], wall: float | None = None) -> dict:
            "calls_per_task": sum(r["calls"] for r in records) / n,
            "tokens_in_per_task": sum(r["tokens_in"] for r in records) / n,
            "tokens_out_per_task": sum(r["tokens_out"] for r in records) / n,
-           "sr": evaluate.metrics(records)["sr"],
+           "sr": metrics.metrics(records)["sr"],
            "projected_seconds_per_100_tasks": 100 * task_s / n}
     if wall is not None:
         row.update(wall_seconds=wall, setup_seconds=wall - task_s)

@@ -27,6 +27,7 @@ sys.path.insert(0, str(ROOT))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import backends  # noqa: E402
+import metrics  # noqa: E402
 import transcripts  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
@@ -98,7 +99,7 @@ def main(argv=None) -> int:
                 records.append(evaluate.run_task(task, planner, backend))
                 print(f"  {method} penalty {penalty}: {task.task_id} success={records[-1]['success']}",
                       file=sys.stderr, flush=True)
-            summary = evaluate.metrics(records)
+            summary = metrics.metrics(records)
             rows.append({"method": method, "repeat_penalty": penalty, "tasks": len(records),
                          "successes": sum(bool(r["success"]) for r in records),
                          "executable": sum(bool(r["executable"]) for r in records),

@@ -14,6 +14,7 @@ import pytest
 
 import evaluate
 import llm
+import metrics
 import mldt
 import sim
 from conftest import SETTINGS, TASKS, held_lock, reference_backend, tiny_task
@@ -133,7 +134,7 @@ def test_prompt_too_long_is_recorded_and_the_run_goes_on(tmp_path):
     assert failed["error_type"] == evaluate.PROMPT_TOO_LONG and "9999" in failed["message"]
     assert not failed["executable"] and not failed["success"] and failed["plan"] == []
     assert all(r["success"] for i, r in enumerate(records) if i != 2)
-    assert evaluate.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
+    assert metrics.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
 
 
 def test_tasks_to_do_are_ordered_by_their_first_prompt_and_records_come_back_in_task_order(tmp_path):
@@ -244,7 +245,7 @@ def test_metrics_follow_the_papers_definitions():
     records = [record(True, True, [(1, 1)]), record(False, True, [(0, 2)]),        # empty plan: executable
                record(False, False, [(1, 2), (3, 1)], error="affordance"),
                record(False, False, [(0, 1)], error="prompt_too_long")]
-    m = evaluate.metrics(records)
+    m = metrics.metrics(records)
     assert (m["sr"], m["exe"]) == (25.0, 50.0)
     assert m["errors"] == {"affordance": 1, "prompt_too_long": 1}
     # Micro recall caps surplus objects at the required count: (1 + 0 + 1 + 1 + 0) / (1 + 2 + 2 + 1 + 1).
@@ -258,24 +259,24 @@ def test_a_task_is_runaway_when_any_completion_ran_to_its_token_cap():
                dict(record(True, True), outputs=[{"finish_reason": "stop"}, {"finish_reason": "decided"}]),
                dict(record(False, False, error="missing_step"), outputs=[{"finish_reason": "length"}]),
                record(True, True)]                                    # a record without an outputs field
-    assert evaluate.metrics(records)["runaway"] == 2
+    assert metrics.metrics(records)["runaway"] == 2
 
 
 def test_only_executable_tasks_with_no_step_count_as_empty_plans():
     records = [dict(record(False, True), plan=[]), dict(record(True, True), plan=["[walk] <sink> (1)"]),
                dict(record(False, False, error="prompt_too_long"), plan=[]), record(False, True)]
-    assert evaluate.metrics(records)["empty_plans"] == 1
+    assert metrics.metrics(records)["empty_plans"] == 1
 
 
 def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
     records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
-    m = evaluate.metrics(records)
+    m = metrics.metrics(records)
     assert (m["sr"], m["exe"]) == (14.5, 66.5)        # 58 and 266 of the 400 tasks
 
 
 def test_min_step_bins_cover_every_record_once():
     records = [record(s % 2 == 0, True, min_steps=s) for s in (4, 9, 10, 25, 61, 130)]
-    bins = evaluate.sr_by_min_steps(records)
+    bins = metrics.sr_by_min_steps(records)
     assert sum(b["n"] for b in bins) == len(records)
     assert [b["bin"] for b in bins] == ["0-9", "10-19", "20-29", "60-79", "100+"]
     assert bins[0]["sr"] == 50.0

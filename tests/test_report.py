@@ -16,6 +16,7 @@ import zlib
 import pytest
 
 import evaluate
+import metrics
 import mldt
 import report
 from conftest import SETTINGS, reference_backend, tiny_task
@@ -349,7 +350,7 @@ def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
                       "scripted, +smollm2-135m-embodied, N=0, adapter bbbbbbbb"]
     rows = [cells[("embodied", label)]["indistribution"]["records"] for label in labels]
     assert [len(r) for r in rows] == [3, 3]
-    assert [evaluate.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
+    assert [metrics.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
     alone = report.gather(dirs[:1])
     assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
     (dirs[1] / "manifest.json").write_text((dirs[1] / "manifest.json").read_text().replace("b" * 64, ""))
