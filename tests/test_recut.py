@@ -9,6 +9,7 @@ import datagen
 import evaluate
 import llm
 import mldt
+import oracle
 import reproduce
 import rules
 import runaway
@@ -146,7 +147,7 @@ def test_a_row_replayed_under_new_rule_options_plans_what_a_live_run_under_them_
 def test_a_run_records_its_rule_options_and_a_manifest_without_them_replays_under_the_legacy_ones(tmp_path):
     assert evaluate.run_rules({"rules": "mldt"}) == ("mldt", sorted(sim.LEGACY_OPTIONS["mldt"]))
     assert evaluate.run_rules({"rules": "vh", "rule_options": ["unity"]}) == ("vh", ["unity"])
-    plan = sim.oracle_plan(TASK.scene, TASK.goal)
+    plan = oracle.oracle_plan(TASK.scene, TASK.goal)
     opened = next(i for i, line in enumerate(plan) if line.startswith("[open]"))
     again = plan[:opened + 1] + [plan[opened]] + plan[opened + 1:]      # an open repeated: UNITY's no-op
 
