@@ -7,8 +7,10 @@
 
 Each task gets executable, success, goal-condition recall, the first failing step with its error type
 and message, and the unmet goal predicates; the summary gives SR, Exe and GCR overall, by dataset
-and by min-step bin (evaluate.py's metrics, so grades and runs agree). Reports are JSON and Markdown,
-byte-identical for the same submission: sorted keys, no timestamps, the file named by its file name.
+and by min-step bin (evaluate.py's metrics, so grades and runs agree). A task's record is made by
+`evaluate.run_task`, which records `mldt eval`'s tasks, so it has a run record's fields. Reports are
+JSON and Markdown, byte-identical for the same submission: sorted keys, no timings or timestamps, the
+file named by its file name.
 `mldt grade DIR/` grades every `*.jsonl` in a folder and writes a leaderboard (Markdown, CSV, HTML)
 ranked by SR, then Exe. `mldt export` writes the tasks and their prompts for planning outside the kit.
 
@@ -40,7 +42,6 @@ import evaluate
 import mldt
 import pages
 import prompts
-import sim
 from kit import write_atomic
 from llm import ScriptedBackend
 from pages import md, visible
@@ -99,23 +100,37 @@ def plan_from_output(parts: Sequence[str], method: str,
     return plan, dropped, cut
 
 
-def _unrun(task, status: str, message: str, line: int | None = None, kind: str | None = None) -> dict:
-    """The record of a task that was not executed: missing or invalid."""
+class _Submitted:
+    """A planner whose plan is a submission's, so that grading records each task through
+    `evaluate.run_task`, as `mldt eval` does: one record shape for runs and grades."""
+
+    name = "submission"
+
+    def __init__(self, plan: list[str], dropped: list[str]):
+        self._result = mldt.PlanResult(plan=plan, dropped=dropped)
+
+    def plan(self, task, backend) -> mldt.PlanResult:
+        return self._result
+
+
+def _record(task, rules: str, status: str, line: int | None, kind: str | None, plan: list[str],
+            dropped: list[str], cut: int = 0) -> dict:
+    """`evaluate.run_task`'s record of `plan` on the task (no timings: a grade is deterministic),
+    plus how the submission gave it: status, line, kind and the lines cut off a run-on answer."""
+    record = evaluate.comparable(evaluate.run_task(task, _Submitted(plan, dropped), None, rules))
+    return {**record, "status": status, "line": line, "kind": kind, "cut_lines": cut}
+
+
+def _unrun(task, rules: str, status: str, message: str, line: int | None = None,
+           kind: str | None = None) -> dict:
+    """The record of a task that was not executed, missing or invalid: no plan, not executable,
+    every goal condition unmet (as PROMPT_TOO_LONG in evaluate.run_task, but with no goal credit)."""
     goal = {k: [0, int(c)] for k, c in sorted(task.goal.items())}
-    return _record(task, status, line, kind, plan=[], dropped=[], cut=0, executable=False, success=False,
-                   steps_run=0, failed_step=None, error_type=status, message=message, gcr=0.0,
-                   unmet=[k for k, (_, c) in goal.items() if c > 0], goal_status=goal)
-
-
-def _record(task, status: str, line: int | None, kind: str | None, plan: list[str], dropped: list[str],
-            cut: int, **fields) -> dict:
-    failed = fields["failed_step"]
-    sample = [d.strip()[:120] for d in dropped if d.strip() and not d.strip().startswith("#")
-              and d.strip() != "def task():"][:3]
-    return {"task_id": task.task_id, "dataset": task.dataset, "min_steps": task.min_steps,
-            "status": status, "line": line, "kind": kind, "steps": len(plan),
-            "failed_line": plan[failed] if failed is not None and failed < len(plan) else None,
-            "dropped": len(dropped), "dropped_sample": sample, "cut_lines": cut, **fields}
+    record = _record(task, rules, status, line, kind, plan=[], dropped=[])
+    record.update(executable=False, success=False, steps_run=0, failed_step=None, error_type=status,
+                  message=message, gcr=0.0, unmet=[k for k, c in task.goal.items() if int(c) > 0],
+                  goal_status=goal)      # unmet in goal order, as sim.execute lists it
+    return record
 
 
 def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
@@ -126,23 +141,18 @@ def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
     if entry.plan is not None:
         plan, dropped = list(entry.plan), []
     elif method is None:
-        return _unrun(task, "invalid", 'the line holds "output": grade with --method FORMAT '
+        return _unrun(task, rules, "invalid", 'the line holds "output": grade with --method FORMAT '
                       f'({", ".join(OUTPUT_FORMATS)}) to say how to parse it', entry.line, kind)
     else:
         plan, dropped, cut = plan_from_output(entry.output, method, entry.output_is_list)
         if len(plan) > limits.plan_steps:
-            return _unrun(task, "invalid", f"the output parses to {len(plan)} steps (the limit is "
+            return _unrun(task, rules, "invalid", f"the output parses to {len(plan)} steps (the limit is "
                           f"{limits.plan_steps})", entry.line, kind)
         longest = max(plan, key=len, default="")
         if len(longest) > limits.step_chars:
-            return _unrun(task, "invalid", f"the output parses to a step of {len(longest)} characters "
-                          f"(the limit is {limits.step_chars})", entry.line, kind)
-    ex = sim.execute(task.scene, plan, task.goal, rules=rules)
-    return _record(task, "graded", entry.line, kind, plan, dropped, cut=cut, executable=bool(ex.executable),
-                   success=bool(ex.success), steps_run=ex.steps_run, failed_step=ex.failed_step,
-                   error_type=ex.error_type, message=ex.message, gcr=float(ex.gcr),
-                   unmet=sorted(ex.unmet),
-                   goal_status={k: [int(m), int(r)] for k, (m, r) in sorted(ex.goal_status.items())})
+            return _unrun(task, rules, "invalid", f"the output parses to a step of {len(longest)} "
+                          f"characters (the limit is {limits.step_chars})", entry.line, kind)
+    return _record(task, rules, "graded", entry.line, kind, plan, dropped, cut)
 
 
 # Closest-id suggestions for the first this many unknown ids of a file only: each costs a scan of
@@ -220,9 +230,9 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
             records.append(grade_entry(task, entry, method, rules, limits))
         elif task.task_id in rejected:
             bad = rejected[task.task_id]
-            records.append(_unrun(task, "invalid", f"line {bad.line}: {bad.message}", bad.line))
+            records.append(_unrun(task, rules, "invalid", f"line {bad.line}: {bad.message}", bad.line))
         else:
-            records.append(_unrun(task, "missing", "no line for this task in the submission"))
+            records.append(_unrun(task, rules, "missing", "no line for this task in the submission"))
     if method is None and any(r["kind"] == "output" for r in records):
         problems.append(Problem(None, "method", 'lines hold "output" but no --method was given; those '
                                 f'tasks count as invalid (choose one of {", ".join(OUTPUT_FORMATS)})'))
@@ -245,7 +255,17 @@ def _result_text(rec: dict) -> str:
         return "success"
     if rec["executable"]:
         return "executable, goal not reached"
-    return f"failed at step {rec['failed_step'] + 1} of {rec['steps']}"
+    return f"failed at step {rec['failed_step'] + 1} of {len(rec['plan'])}"
+
+
+def _failed_line(rec: dict) -> str:
+    failed, plan = rec["failed_step"], rec["plan"]
+    return plan[failed] if failed is not None and failed < len(plan) else ""
+
+
+def _dropped_sample(rec: dict) -> list[str]:
+    """Up to three dropped lines worth showing: comments and the `def task():` line are not."""
+    return [d[:120] for d in rec["dropped"] if not d.startswith("#") and d != "def task():"][:3]
 
 
 def _unmet_text(rec: dict) -> str:
@@ -285,11 +305,11 @@ def render_markdown(report: dict) -> str:
             "| task | set | min steps | result | GCR % | failing step | error | message | unmet goals (met/required) |",
             "| --- | --- | ---: | --- | ---: | --- | --- | --- | --- |"]
     for rec in report["tasks"]:
-        step = md(rec["failed_line"], 120) if rec["failed_line"] else ""
+        step = md(_failed_line(rec), 120)
         notes = [rec["message"] or ""]
         if rec["dropped"] and rec["kind"] == "output":
-            shown = "; ".join(rec["dropped_sample"])
-            notes.append(f"({rec['dropped']} output lines were not actions"
+            shown = "; ".join(_dropped_sample(rec))
+            notes.append(f"({len(rec['dropped'])} output lines were not actions"
                          + (f", e.g. {shown})" if shown else ", comments only)"))
         if rec["cut_lines"]:
             notes.append(f"({rec['cut_lines']} lines after a repeated prompt line were cut off, as the "

@@ -58,7 +58,7 @@ def test_perfect_submission(tasks):
     assert [r["task_id"] for r in report["tasks"]] == ["kitchen-1", "kitchen-2", "novel-1", "long-1"]
     recs = by_id(report)
     assert all(outcome(r) == ("graded", True, True, None, None) for r in recs.values())
-    assert recs["long-1"]["steps"] == recs["long-1"]["steps_run"] == 25
+    assert len(recs["long-1"]["plan"]) == recs["long-1"]["steps_run"] == 25
     assert recs["long-1"]["unmet"] == [] and recs["long-1"]["gcr"] == 1.0
     by_set = report["summary"]["by_dataset"]
     assert list(by_set) == ["indistribution", "noveltasks", "longtasks"]
@@ -83,21 +83,21 @@ def test_empty_plans_are_executable_and_unsuccessful(tasks):
     assert overall["gcr"] == round(100 * 2 / 11, 4)           # the closed microwave, twice
     recs = by_id(report)
     assert [round(recs[t]["gcr"], 6) for t in recs] == [0.0, round(1 / 3, 6), 0.0, round(1 / 6, 6)]
-    assert recs["kitchen-2"]["unmet"] == ["inside_cupcake_12", "turnon_12"]
+    assert recs["kitchen-2"]["unmet"] == ["turnon_12", "inside_cupcake_12"]      # in goal order
 
 
 def test_mistakes_give_the_first_failing_step_and_its_error(tasks):
     report = graded(tasks, "mistakes.jsonl")
     recs = by_id(report)
     assert outcome(recs["kitchen-1"]) == ("graded", False, False, 1, "missing_step")
-    assert recs["kitchen-1"]["failed_line"] == "[grab] <plate> (20)"
+    assert recs["kitchen-1"]["plan"][1] == "[grab] <plate> (20)"
     assert "<plate> (20) is inside other closed thing" in recs["kitchen-1"]["message"]
     assert outcome(recs["kitchen-2"]) == ("graded", False, False, 3, "affordance")
     assert "not open" in recs["kitchen-2"]["message"]
-    assert recs["kitchen-2"]["unmet"] == ["inside_cupcake_12", "turnon_12"]
+    assert recs["kitchen-2"]["unmet"] == ["turnon_12", "inside_cupcake_12"]
     assert outcome(recs["novel-1"]) == ("graded", False, False, 1, "unknown_action")
     assert outcome(recs["long-1"]) == ("graded", False, False, 0, "parse")
-    assert recs["long-1"]["failed_line"] == "walk to the kitchen" and recs["long-1"]["steps_run"] == 0
+    assert recs["long-1"]["plan"][0] == "walk to the kitchen" and recs["long-1"]["steps_run"] == 0
     overall = report["summary"]["overall"]
     assert (overall["sr"], overall["exe"], overall["gcr"]) == (0.0, 0.0, round(100 * 2 / 11, 4))
     assert overall["errors"] == {"affordance": 1, "missing_step": 1, "parse": 1, "unknown_action": 1}
@@ -129,7 +129,7 @@ def test_hostile_submission(tasks, tmp_path, monkeypatch):
     recs = by_id(report)
     assert recs["kitchen-1"]["status"] == "graded" and not recs["kitchen-1"]["executable"]
     assert outcome(recs["kitchen-2"]) == ("graded", True, False, None, None)
-    assert recs["kitchen-2"]["steps"] == 1 and recs["kitchen-2"]["dropped"] == 3
+    assert len(recs["kitchen-2"]["plan"]) == 1 and len(recs["kitchen-2"]["dropped"]) == 3
     assert outcome(recs["novel-1"]) == ("graded", True, False, None, None)    # 1e400 in an unused field
     assert recs["long-1"]["status"] == "invalid" and "digits" in recs["long-1"]["message"]
     assert [(p["line"], p["code"]) for p in report["problems"]] == [
@@ -156,15 +156,49 @@ def test_react_outputs_are_parsed_as_the_planner_parses(tasks):
     recs = by_id(report)
     # kitchen-1: the put-back comes after a repeated prompt, which the planner cuts off
     assert outcome(recs["kitchen-1"]) == ("graded", True, False, None, None)
-    assert recs["kitchen-1"]["steps"] == 3 and recs["kitchen-1"]["dropped"] == 2
+    assert len(recs["kitchen-1"]["plan"]) == 3 and len(recs["kitchen-1"]["dropped"]) == 2
     assert recs["kitchen-1"]["cut_lines"] == 4
     # kitchen-2: a double-quoted call is not an action (it is dropped, and shown in the feedback)
     assert outcome(recs["kitchen-2"]) == ("graded", True, False, None, None)
-    assert recs["kitchen-2"]["dropped_sample"] == ['switchon("microwave(id:12)")']
+    assert recs["kitchen-2"]["dropped"] == ['switchon("microwave(id:12)")']
     assert recs["kitchen-2"]["unmet"] == ["turnon_12"]
     assert outcome(recs["novel-1"]) == ("graded", False, False, 3, "affordance")
-    assert recs["novel-1"]["dropped_sample"] == ["switchoff('microwave(id:12)')"]
+    assert recs["novel-1"]["dropped"] == ["switchoff('microwave(id:12)')"]
     assert recs["long-1"]["status"] == "missing"
+
+
+def test_the_feedback_names_what_was_dropped_or_cut(tasks):
+    rows = {line.split(" | ")[0][2:]: line for line in
+            grade.render_markdown(graded(tasks, "react_outputs.jsonl", "react")).splitlines()
+            if line.startswith("| kitchen-") or line.startswith("| novel-")}
+    assert "(2 output lines were not actions, comments only) (4 lines after a repeated" in rows["kitchen-1"]
+    assert '(1 output lines were not actions, e.g. switchon("microwave(id:12)"))' in rows["kitchen-2"]
+    assert "| failed at step 4 of 4 | 0.0 | \\[putin\\] &lt;plate&gt; (21)" in rows["novel-1"]
+
+
+def test_a_grade_record_is_the_record_mldt_eval_writes(tasks):
+    """Grading records through evaluate.run_task: the same fields, the same values, for the same plan
+    (timings aside), plus how the submission gave the task."""
+    import evaluate
+    from mldt import PlanResult
+
+    class Fixed:
+        name = "fixed"
+
+        def __init__(self, plan, dropped):
+            self.result = PlanResult(plan=plan, dropped=dropped)
+
+        def plan(self, task, backend):
+            return self.result
+    for name, method in (("mistakes.jsonl", None), ("react_outputs.jsonl", "react"), ("empty.jsonl", None)):
+        for task, rec in zip(tasks, graded(tasks, name, method)["tasks"]):
+            run = evaluate.comparable(evaluate.run_task(task, Fixed(rec["plan"], rec["dropped"]), None))
+            given = {k: rec.pop(k) for k in ("status", "line", "kind", "cut_lines")}
+            assert set(rec) == set(run), (name, task.task_id)
+            if given["status"] == "graded":
+                assert rec == run, (name, task.task_id)
+            else:                       # missing or invalid: no goal credit, unlike an empty plan
+                assert (rec["executable"], rec["gcr"], rec["error_type"]) == (False, 0.0, given["status"])
 
 
 def test_outputs_without_method_are_invalid_with_a_hint(tasks):

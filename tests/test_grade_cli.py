@@ -137,7 +137,7 @@ def test_assignment_walk_through(tasks, tmp_path, capsys, method):
     report = json.loads(capsys.readouterr().out)
     assert report["summary"]["overall"]["success"] == 99
     first = report["tasks"][0]
-    assert not first["success"] and first["dropped_sample"] == ["I am not sure what to do next."]
+    assert not first["success"] and first["dropped"] == ["I am not sure what to do next."]
 
 
 def test_mldt_assignment_follows_the_documented_recipe(tasks, tmp_path, capsys):
