@@ -26,7 +26,7 @@ import sys
 from functools import lru_cache
 from pathlib import Path
 
-from kit import DATA_DIR, DATASETS, write_atomic
+from kit import DATA_DIR, DATASET_NAMES, DATASETS, write_atomic
 import sim
 from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES,
                         LAYOUT_SEED, ROOMS, SURFACE_CLASSES, TRAINING_LAYOUTS, _layout_index,
@@ -719,15 +719,13 @@ def paper_table1() -> dict[str, list[float]]:
 def table1_markdown(root: Path = DATA_DIR) -> str:
     """Table 1 of our test sets beside the paper's, as Markdown."""
     paper = paper_table1()
-    names = {"indistribution": "In-Distribution", "novelscenes": "NovelScenes",
-             "noveltasks": "NovelTasks", "longtasks": "LongTasks"}
     lines = ["| dataset | goals number | action steps | objects number | objects variety |",
              "| --- | --- | --- | --- | --- |"]
     for dataset in DATASETS:
         ours = table1_row(load_tasks(dataset, "test", root))
         cells = [f"{o:.2f} ({p:.2f}, {100 * (o - p) / p:+.1f} %)"
                  for o, p in zip(ours, paper[dataset])]
-        lines.append(f"| {names[dataset]} | " + " | ".join(cells) + " |")
+        lines.append(f"| {DATASET_NAMES[dataset]} | " + " | ".join(cells) + " |")
     return "\n".join(lines + ["", "Ours over each set's 100 test tasks; in brackets the paper's "
                               "Table 1 figure and our difference from it."])
 

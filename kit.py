@@ -1,5 +1,6 @@
-"""The kit's shared facts, each in one place: where things are, the test sets and the methods, and
-the file helpers every module uses (checksums, atomic writes, staged folders).
+"""The kit's shared facts, each in one place: where things are, the test sets (and the paper's names
+for them) and the methods, and the file helpers every module uses (checksums, atomic writes, staged
+folders).
 
 Every other module imports these from here; this module imports nothing of the kit.
 """
@@ -16,6 +17,8 @@ ROOT = Path(__file__).resolve().parent
 DATA_DIR = ROOT / "data"
 RESULTS_DIR = ROOT / "results"
 DATASETS = ("indistribution", "novelscenes", "noveltasks", "longtasks")
+DATASET_NAMES = {"indistribution": "In-Distribution", "novelscenes": "NovelScenes",   # the paper's names
+                 "noveltasks": "NovelTasks", "longtasks": "LongTasks"}
 LLM_METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task")   # the paper's modes (mldt.py)
 METHODS = LLM_METHODS + ("oracle",)                                      # and the upper bound, no model
 

@@ -24,14 +24,12 @@ import datagen
 import evaluate
 import pages
 from evaluate import DATASETS, fmt, metrics, sr_by_min_steps
-from kit import DATA_DIR, RESULTS_DIR, ROOT
+from kit import DATA_DIR, DATASET_NAMES, LLM_METHODS, RESULTS_DIR, ROOT
 from pages import visible
 
 REPORT_DIR = RESULTS_DIR / "report"
 PAPER_FILE = DATA_DIR / "paper.json"
-DATASET_NAMES = {"indistribution": "In-Distribution", "novelscenes": "NovelScenes",
-                 "noveltasks": "NovelTasks", "longtasks": "LongTasks"}
-METHOD_ORDER = ("oracle", "embodied", "react", "mldt", "mldt-goal", "mldt-task")
+METHOD_ORDER = ("oracle",) + LLM_METHODS       # rows: the upper bound first, then the paper's methods
 ABLATIONS = ("mldt", "mldt-goal", "mldt-task")
 PALETTE = ("#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1",
            "#ff9da7", "#9c755f", "#bab0ac")
@@ -250,10 +248,10 @@ def html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
 
 # ----------------------------------------------------------------------------- SVG figures
 
-METHOD_LABELS = {"oracle": "Oracle", "embodied": "Embodied", "react": "ReAct", "mldt": "MLDT",
-                 "mldt-goal": "MLDT-goal", "mldt-task": "MLDT-task"}
-METHOD_COLORS = {"oracle": "#555555", "embodied": "#4e79a7", "react": "#f28e2b", "mldt": "#59a14f",
-                 "mldt-goal": "#b07aa1", "mldt-task": "#e15759"}
+# each method's name and colour in the figures; other planners show their own name, in PALETTE's rest
+METHOD_STYLES = {"oracle": ("Oracle", "#555555"), "embodied": ("Embodied", "#4e79a7"),
+                 "react": ("ReAct", "#f28e2b"), "mldt": ("MLDT", "#59a14f"),
+                 "mldt-goal": ("MLDT-goal", "#b07aa1"), "mldt-task": ("MLDT-task", "#e15759")}
 # a method's rows in the order of ordered_keys (fine-tuned before N=3): fill tint, line dash, marker
 SHADES = ((0.0, "", "dot"), (0.55, "6 3", "ring"), (0.3, "2 2", "square"), (0.75, "9 3 2 3", "ring"))
 CHAR_W = 0.62          # a sans-serif character's width in font sizes, rounded up: room for every label
@@ -292,7 +290,7 @@ def short_labels(keys) -> dict:
 
 
 def method_label(method: str) -> str:
-    return METHOD_LABELS.get(method, method)
+    return METHOD_STYLES[method][0] if method in METHOD_STYLES else method
 
 
 def series_name(key, labels: dict) -> str:
@@ -301,9 +299,10 @@ def series_name(key, labels: dict) -> str:
 
 def method_colors(cells: dict) -> dict:
     """One colour per method, the same in every figure; other planners take the palette's rest."""
-    rest = [c for c in PALETTE if c not in METHOD_COLORS.values()]
-    others = sorted({k[0] for k in cells} - set(METHOD_COLORS))
-    return METHOD_COLORS | {m: rest[i % len(rest)] for i, m in enumerate(others)}
+    colors = {m: color for m, (_, color) in METHOD_STYLES.items()}
+    rest = [c for c in PALETTE if c not in colors.values()]
+    others = sorted({k[0] for k in cells} - set(colors))
+    return colors | {m: rest[i % len(rest)] for i, m in enumerate(others)}
 
 
 def shades(cells: dict) -> dict:
@@ -568,7 +567,7 @@ def figure8(cells: dict) -> str:
 def figure_pooled(cells: dict, paper: dict, table: str) -> str:
     """Pooled SR per method, coloured by method: the kit's rows of that table (kit-ft full, kit N=3
     lighter) beside the paper's Table 2 or Table 3 columns (hatched), each bar named under the axis."""
-    methods = ("embodied", "react", "mldt")
+    methods = [m for m in METHOD_ORDER if m in paper[table]["rows"]]      # the methods the paper's table has
     rows = {(r[0], r[1]) for r in (table2 if table == "table2" else table3)(cells, paper)[1]}
     keys = [k for k in ordered_keys(cells) if k[0] in methods and k in rows]
     labels, colors, shade = short_labels(ordered_keys(cells)), method_colors(cells), shades(cells)

@@ -41,7 +41,7 @@ import mldt
 import report
 from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
-from kit import METHODS, ROOT
+from kit import LLM_METHODS, METHODS, ROOT
 from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
 
 TRANSCRIPTS_DIR = ROOT / "data" / "transcripts"
@@ -49,7 +49,7 @@ REPRODUCE_DIR = RUNS_DIR / "reproduce"
 LIVE_DIR = RUNS_DIR / "live"
 ADAPTERS_DIR = ROOT / "adapters"
 LIVE_PLAN = (("oracle", 0), ("mldt", 3), ("embodied", 3), ("react", 3), ("mldt-goal", 3), ("mldt-task", 3))
-TUNED_METHODS = ("mldt", "embodied", "react", "mldt-goal", "mldt-task")
+TUNED_METHODS = tuple(method for method, _ in LIVE_PLAN if method in LLM_METHODS)   # in the live plan's order
 # The live spot check of `make reproduce`, chosen to cover the model, both demo rows (each set by one
 # of them) and the fine-tuned MLDT adapter in about a minute and a half on 2 cores: N=3 prompts are
 # prefill-bound at about 2,000 tokens each, the fine-tuned ones short. Entries (method, demos,

@@ -180,6 +180,7 @@ def test_tuned_plan_lists_the_shipped_adapters_in_method_order(tmp_path):
     assert [(m, d, Path(a).name) for m, d, a in plan] == [
         ("react", 0, "smollm2-135m-react.gguf"), ("mldt-goal", 0, "smollm2-135m-mldt-goal.gguf")]
     assert reproduce.tuned_plan("smollm2-135m", tmp_path / "missing") == ()
+    assert sorted(reproduce.TUNED_METHODS) == sorted(kit.LLM_METHODS)     # every method may be tuned
 
 
 def test_a_fine_tuned_row_ships_in_its_own_transcript_and_replays(tmp_path):

@@ -207,6 +207,16 @@ def test_one_colour_per_method_and_a_shade_per_row(shipped_like):
         == {mldt_colour}
 
 
+def test_each_method_of_the_kit_has_a_row_place_a_name_and_a_colour_of_its_own():
+    import kit
+    assert report.METHOD_ORDER[0] == "oracle" and set(report.METHOD_ORDER) == set(kit.METHODS)
+    assert list(report.METHOD_STYLES) == list(report.METHOD_ORDER)
+    colours = [colour for _, colour in report.METHOD_STYLES.values()]
+    assert len(set(colours)) == len(colours)
+    assert set(kit.DATASET_NAMES) == set(kit.DATASETS)
+    assert report.method_label("my-plugin") == "my-plugin" and report.method_label("react") == "ReAct"
+
+
 def test_figure7_is_lines_over_the_bins_with_each_bins_task_count(shipped_like):
     out, _ = shipped_like
     fig7 = svg_of(out, "fig7")
