@@ -124,12 +124,13 @@ def _record(task, rules: str, status: str, line: int | None, kind: str | None, p
 def _unrun(task, rules: str, status: str, message: str, line: int | None = None,
            kind: str | None = None) -> dict:
     """The record of a task that was not executed, missing or invalid: no plan, not executable,
-    every goal condition unmet (as PROMPT_TOO_LONG in evaluate.run_task, but with no goal credit)."""
+    every goal condition unmet, in goal order as sim.execute lists them (as PROMPT_TOO_LONG in
+    evaluate.run_task, but with no goal credit)."""
     goal = {k: [0, int(c)] for k, c in sorted(task.goal.items())}
     record = _record(task, rules, status, line, kind, plan=[], dropped=[])
     record.update(executable=False, success=False, steps_run=0, failed_step=None, error_type=status,
                   message=message, gcr=0.0, unmet=[k for k, c in task.goal.items() if int(c) > 0],
-                  goal_status=goal)      # unmet in goal order, as sim.execute lists it
+                  goal_status=goal)
     return record
 
 

@@ -216,6 +216,12 @@ def test_multi_level_outputs_concatenated_or_listed(tasks):
     assert (recs["kitchen-1"]["cut_lines"], recs["kitchen-2"]["cut_lines"]) == (2, 0)
 
 
+def test_every_llm_method_of_the_kit_has_an_output_format():
+    import kit
+    assert sorted(grade.OUTPUT_FORMATS) == sorted(kit.LLM_METHODS)
+    assert set(grade.SINGLE_CALL) <= {m for m, level in grade.OUTPUT_FORMATS.items() if level == "goal"}
+
+
 @pytest.mark.parametrize("method", list(grade.OUTPUT_FORMATS))
 def test_submitted_outputs_give_the_planners_plan(tasks, method):
     import mldt
