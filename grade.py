@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import datagen
+import evaluate
 import metrics
 import mldt
 import pages
