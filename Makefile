@@ -10,6 +10,8 @@ PY     := $(VENV)/bin/python
 # LLAVA_BUILD=OFF skips llama-cpp-python's multimodal library (mtmd), which the kit never loads.
 LLAMA_CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON -DLLAVA_BUILD=OFF
 PYTEST_ARGS ?=
+# The model `make model` fetches (fetch.py MODELS): smollm2-135m, or gemma3-270m (Gemma Terms of Use).
+MODEL ?= smollm2-135m
 
 .PHONY: all venv install model peers test test-train reproduce data bench finetune clean
 
@@ -29,7 +31,7 @@ $(VENV)/.installed-dev: pyproject.toml | $(PY)
 install: $(VENV)/.installed-dev
 
 model: | $(PY)
-	$(PY) fetch.py smollm2-135m
+	$(PY) fetch.py $(MODEL)
 
 # VirtualHome's executor and EAI's programs (MIT wheels, no dependencies), sha256-checked, cached in
 # .peers/ for tests/test_vh_peers.py and bench/vh_agreement.py; offline, it warns and those tests skip.

@@ -57,7 +57,7 @@ def test_corrupt_model_without_network_is_removed_and_explained(models_copy: Pat
         handle.seek(DEFAULT.size // 2)
         handle.write(bytes([byte[0] ^ 0xFF]))
     result = run_fetch(models_copy, offline=True)
-    assert result.returncode == 1
+    assert result.returncode == 2
     assert "sha256" in result.stdout                    # the reason the file was removed
     assert DEFAULT.filename in result.stderr and DEFAULT.sha256 in result.stderr
     assert not target.exists()
