@@ -13,7 +13,7 @@ PYTEST_ARGS ?=
 # The model `make model` fetches (fetch.py MODELS): smollm2-135m, or gemma3-270m (Gemma Terms of Use).
 MODEL ?= smollm2-135m
 
-.PHONY: all venv install model peers test test-train reproduce data bench finetune clean
+.PHONY: all venv install model default-model peers test test-train reproduce data bench finetune clean
 
 all: test
 
@@ -33,15 +33,19 @@ install: $(VENV)/.installed-dev
 model: | $(PY)
 	$(PY) fetch.py $(MODEL)
 
+# test and reproduce always take the default model, whatever MODEL says (the shell may set one)
+default-model: | $(PY)
+	$(PY) fetch.py smollm2-135m
+
 # VirtualHome's executor and EAI's programs (MIT wheels, no dependencies), sha256-checked, cached in
 # .peers/ for tests/test_vh_peers.py and bench/vh_agreement.py; offline, it warns and those tests skip.
 peers: | $(PY)
 	$(PY) bench/vh_peers.py fetch
 
-test: install model peers
+test: install default-model peers
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-reproduce: install model
+reproduce: install default-model
 	$(PY) -m cli reproduce $(if $(LIVE),--live --ship,) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),)
 
 # Regenerate data/ (scenes, tasks, manifest) byte for byte from the generator's seeds, then the
