@@ -186,8 +186,9 @@ class LLMPlanner:
             shown = self._pool(pool).top(query, self.demos) if self.demos else []
             prompt = header + P.insert_demos(shown) + body
             reply = respond(level, prompt, unit, until(level, marker, parse, plan))
-            # The paper strips the answer, cuts it at the marker, then parses (llm_policy.py).
-            kept, truncated = P.truncate(reply["text"].strip(), marker)
+            # The paper keeps the text after the last copy of the prompt, strips it, cuts it at the
+            # marker, then parses (llm_policy.py).
+            kept, truncated = P.truncate(P.after_prompt(reply["text"], prompt).strip(), marker)
             parsed, dropped = parse(kept)
             outputs.append({"level": level, "prompt": prompt, **reply, "unit": unit, "pool": pool,
                             "header": header, "truncated": truncated, "parsed": parsed,

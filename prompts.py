@@ -7,7 +7,8 @@ sends to the model, and turns what the model writes back into VirtualHome script
   `split_goal`: the goal-level rule (group predicates by target id, first-appearance order),
   `location_line`: the `# key object location:` clauses, `goal_prompt` / `action_prompt`: whole prompts
   from the templates in `prompts/`, `demo_content`: a demo as it is stored in a pool;
-* `truncate`, `parse_subtasks`, `parse_actions`: the code's post-processing, keeping every dropped line;
+* `after_prompt`, `truncate`, `parse_subtasks`, `parse_actions`: the code's post-processing, keeping every
+  dropped line;
 * `match_goal`, `match_task`: the masked strings demo retrieval compares;
 * the perfect answers each level would get (`embodied_answer`, `react_answer`, `task_answer`,
   `action_answer`), rendered from the oracle's subtasks, for demo pools, corpora and tests.
@@ -198,6 +199,14 @@ def match_task(subtask: str) -> str:
 
 
 # ----------------------------------------------------------------------------- parsing
+
+
+def after_prompt(text: str, prompt: str) -> str:
+    """The paper's `output.split(prompt)[-1]` for a backend that returns only the continuation: the
+    text after the last copy of `prompt` in prompt + text, which is `text.split(prompt)[-1]` (the
+    leftmost copy in prompt + text is the prompt itself). No kit backend returns such a copy: every
+    prompt holds its level's stop marker (bench/prompt_repeat.py)."""
+    return text.split(prompt)[-1] if prompt else text
 
 
 def truncate(text: str, marker: str) -> tuple[str, bool]:

@@ -214,6 +214,23 @@ def test_stop_sequences_do_not_change_the_parsed_plan():
         assert any(o["truncated"] for o in raw.outputs)
 
 
+def test_an_answer_that_repeats_its_prompt_is_parsed_after_the_last_copy():
+    """The paper keeps what follows the last copy of the prompt (`output.split(prompt)[-1]`). No kit
+    backend returns one (the stop marker is in every prompt), so the backend here ignores stops."""
+    task = _two_target_task()
+    for method in LLM_METHODS:
+        table = {p: a for _, p, a in mldt.reference_outputs(task, method)}
+        wrong = "walk('bathroom(id:1)')\n"
+        repeats = {p: wrong + p + a for p, a in table.items()}
+
+        class IgnoresStops(llm.ScriptedBackend):
+            def complete(self, prompt, max_tokens, stop=(), grammar=None):
+                return super().complete(prompt, max_tokens, (), grammar)
+        result = mldt.make_planner(method).plan(task, IgnoresStops(repeats))
+        assert result.plan == sim.oracle_plan(task.scene, task.goal)
+        assert "walk('bathroom(id:1)')" not in result.dropped
+
+
 def test_prompt_too_long_propagates():
     class TooLong:
         def complete(self, prompt, max_tokens, stop=(), grammar=None):

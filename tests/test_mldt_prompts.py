@@ -222,6 +222,17 @@ def test_truncation_cuts_at_the_first_marker():
     assert P.truncate("x", P.GOAL_MARKER) == ("x", False)
 
 
+def test_after_prompt_keeps_the_text_after_the_last_copy_as_the_papers_split_does():
+    prompt = P.action_prompt("grab a(id:1) in b(id:2)")
+    text = f"walk('x(id:9)')\n{prompt}walk('y(id:8)')\n{prompt}walk('b(id:2)')"
+    assert P.after_prompt(text, prompt) == "walk('b(id:2)')"
+    assert P.after_prompt("walk('b(id:2)')", prompt) == "walk('b(id:2)')"
+    # the paper splits prompt + output from the left: a prompt that overlaps itself is no rsplit
+    for prompt, text in (("aa", "aaa"), ("aba", "bababa"), ("x", "")):
+        assert P.after_prompt(text, prompt) == (prompt + text).split(prompt)[-1]
+    assert P.after_prompt("aaa", "aa") == "a"
+
+
 def test_goal_sentences_match_the_corpus():
     assert P.describe_goal("closed_dishwasher(id:152): 1,turnon_dishwasher(id:152): 1,"
                            "inside_cutleryfork_dishwasher(id:152): 3,inside_wineglass_dishwasher(id:152): 3") == (
