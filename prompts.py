@@ -204,8 +204,8 @@ def match_task(subtask: str) -> str:
 def after_prompt(text: str, prompt: str) -> str:
     """The paper's `output.split(prompt)[-1]` for a backend that returns only the continuation: the
     text after the last copy of `prompt` in prompt + text, which is `text.split(prompt)[-1]` (the
-    leftmost copy in prompt + text is the prompt itself). No kit backend returns such a copy: every
-    prompt holds its level's stop marker (bench/prompt_repeat.py)."""
+    leftmost copy in prompt + text is the prompt itself). A backend that honours the stop sequences
+    never returns a copy, since every prompt holds its level's marker (bench/prompt_repeat.py)."""
     return text.split(prompt)[-1] if prompt else text
 
 
