@@ -1,7 +1,10 @@
 """What a change of the `mldt` rules does to the shipped rows: every shipped run is replayed from its
-transcript (as `make reproduce` does) under the rules before the Unity relaxations and under today's,
-and per row the script counts the tasks whose outcome (success, executable, error type) changes and
-the tasks that would need model completions that the transcript store does not hold.
+transcript (as `make reproduce` does) under the rules its manifest was scored with (`rule_options`,
+else rules.LEGACY_OPTIONS) and under new ones (default: today's defaults, with UNITY), and per row the
+script counts the tasks whose outcome (success, executable, error type) changes and the tasks that
+would need model completions that the transcript store does not hold. The new rules are replayed as
+a rerun of the row would make its calls: with the runaway stop (runaway.py, shown not to change an
+outcome by bench/runaway_proof.py), so that the completions a rescore computed are found.
 
     python bench/rules_impact.py [--limit N] [--runs NAME,...] [--list] [--new OPTION,...]
 
@@ -20,37 +23,39 @@ sys.path.insert(0, str(ROOT))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import llm  # noqa: E402
+import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import rules  # noqa: E402
+import runaway  # noqa: E402
 
-OLD = frozenset((rules.CARRY_TO_NEW_ROOM, rules.STANDUP_LEAVES_SEAT))   # mldt before issue 35 / defect 11
-NEW = frozenset(rules.OPTIONS)                                           # with the checks and UNITY
-DEFAULT = rules.DEFAULT_OPTIONS["mldt"]
+NEW = sorted(rules.DEFAULT_OPTIONS["mldt"])
 
 
-def outcome(task, planner, backend, options: frozenset):
+def outcome(task, planner, backend, options):
     """(success, executable, error type, name mismatches) of one task, or "missing" when the planner
     asks for a completion the store lacks."""
-    rules.DEFAULT_OPTIONS["mldt"] = options
     try:
-        record = evaluate.run_task(task, planner, backend, rules="mldt")
+        record = evaluate.run_task(task, planner, backend, rules="mldt", options=options)
     except llm.TranscriptMissing:
         return "missing"
-    finally:
-        rules.DEFAULT_OPTIONS["mldt"] = DEFAULT
     return record["success"], record["executable"], record["error_type"], len(record.get("name_mismatches", []))
 
 
-def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None,
-               options: frozenset = NEW) -> dict:
+def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None, options=NEW) -> dict:
     settings = manifest["settings"]
-    planner = reproduce.manifest_planner(manifest)
-    backend = reproduce.replay_backend(transcript, manifest["backend"])
+    old_options = evaluate.run_rules(settings)[1]
+    old_planner = reproduce.manifest_planner(manifest)
+    cut = manifest["planner"].get("stop_when_decided")
+    new_planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
+                                    grammar=settings.get("grammar", False),
+                                    **({"stop_when_decided": cut, "decided_options": options} if cut else {}))
+    old_backend = reproduce.replay_backend(transcript, manifest["backend"])
+    new_backend = reproduce.replay_backend(transcript, {**manifest["backend"], "loop_stop": runaway.RULE})
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
     changed, missing, old_sr, new_sr, old_exe, new_exe, mismatched = [], [], 0, 0, 0, 0, 0
     for task in tasks:
-        old = outcome(task, planner, backend, OLD)
-        new = outcome(task, planner, backend, options)
+        old = outcome(task, old_planner, old_backend, old_options)
+        new = outcome(task, new_planner, new_backend, options)
         if "missing" in (old, new):
             missing.append(task.task_id)
             continue
@@ -58,9 +63,9 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
         old_exe, new_exe = old_exe + old[1], new_exe + new[1]
         if old[:3] != new[:3]:
             changed.append(task.task_id)
-    return {"tasks": len(tasks), "changed": changed, "missing": missing, "success_old": old_sr,
-            "success_new": new_sr, "executable_old": old_exe, "executable_new": new_exe,
-            "with_name_mismatch": mismatched}
+    return {"tasks": len(tasks), "old_options": old_options, "new_options": list(options), "changed": changed,
+            "missing": missing, "success_old": old_sr, "success_new": new_sr, "executable_old": old_exe,
+            "executable_new": new_exe, "with_name_mismatch": mismatched}
 
 
 def main(argv=None) -> int:
@@ -70,7 +75,7 @@ def main(argv=None) -> int:
     parser.add_argument("--list", action="store_true", help="print the task ids")
     parser.add_argument("--new", help=f"comma-separated options of the new rules (default: {','.join(NEW)})")
     args = parser.parse_args(argv)
-    new = frozenset(args.new.split(",")) if args.new else NEW
+    new = sorted(set(args.new.split(","))) if args.new else NEW
     wanted = set(args.runs.split(",")) if args.runs else None
     out = {}
     print("run/dataset: tasks, outcome changed, need missing completions, successes old -> new, "
