@@ -1,6 +1,6 @@
 """Does the runaway stop (runaway.py) ever change a task's outcome? Checked on every shipped run.
 
-    .venv/bin/python bench/runaway_proof.py [--runs NAME ...]
+    .venv/bin/python bench/runaway_proof.py [--runs NAME ...] [--rules-now]
 
 Every shipped run (data/transcripts/<run>/<set>.manifest.json) is replayed task by task twice through
 the same planner and executor: once as shipped, once with every completion cut where the rule first
@@ -10,7 +10,8 @@ success, executability, the failing step, its error type, goal-condition recall 
 conditions. A cut that makes the planner ask for a completion the transcript lacks is counted apart
 (`missing`): its outcome cannot be checked without the model. Writes results/bench/runaway.json and
 prints "N of N identical" over the tasks the rule touches, and over the completions that ran to their
-token cap.
+token cap. Each run is scored (and its decided check made) under the rule options its manifest
+records (evaluate.run_rules); `--rules-now` uses today's defaults instead (writes runaway-now.json).
 """
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ import evaluate  # noqa: E402
 import llm  # noqa: E402
 import reproduce  # noqa: E402
 import runaway  # noqa: E402
+import sim  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench" / "runaway.json"
 OUTCOME = ("success", "executable", "failed_step", "error_type", "gcr", "unmet")
@@ -47,16 +49,23 @@ class LoopCut:
         return getattr(self.inner, name)
 
 
-def check_run(manifest: dict, transcript: Path, dataset: str) -> dict:
+def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = False) -> dict:
     settings = manifest["settings"]
-    rules = settings.get("rules", "mldt")
-    planner = reproduce.manifest_planner(manifest)
+    rules, options = evaluate.run_rules(settings)
+    if rules_now:
+        options = sorted(sim.DEFAULT_OPTIONS[rules])
+        settings = {**settings, "rule_options": options}
+    planner = reproduce.manifest_planner({**manifest, "settings": settings})
     shipped = reproduce.replay_backend(transcript, manifest["backend"])
     counts = {"tasks": 0, "touched": 0, "identical": 0, "differ": [], "missing": [],
               "capped": set(), "capped_cut": set(), "cut": {}, "chars": 0, "chars_saved": 0}
     for task in datagen.load_tasks(dataset)[: settings.get("limit")]:
         counts["tasks"] += 1
-        full = evaluate.run_task(task, planner, shipped, rules)
+        try:
+            full = evaluate.run_task(task, planner, shipped, rules, options)
+        except llm.TranscriptMissing:         # under other rules than the row's: a cut that now goes on
+            counts["missing"].append(task.task_id)
+            continue
         ends = [runaway.loop_end(o["text"] or "") for o in full["outputs"]]
         for output, end in zip(full["outputs"], ends):
             text = output["text"] or ""
@@ -72,7 +81,7 @@ def check_run(manifest: dict, transcript: Path, dataset: str) -> dict:
             continue
         counts["touched"] += 1
         try:
-            short = evaluate.run_task(task, planner, LoopCut(shipped), rules)
+            short = evaluate.run_task(task, planner, LoopCut(shipped), rules, options)
         except llm.TranscriptMissing:
             counts["missing"].append(task.task_id)
             continue
@@ -87,6 +96,7 @@ def check_run(manifest: dict, transcript: Path, dataset: str) -> dict:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs", nargs="*", help="shipped run names (default: all)")
+    parser.add_argument("--rules-now", action="store_true", help="score under today's rule defaults")
     args = parser.parse_args(argv)
     started = time.perf_counter()
     rows, total = {}, {"touched": 0, "identical": 0, "missing": 0, "differ": 0}
@@ -94,7 +104,7 @@ def main(argv=None) -> int:
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
         if args.runs and name not in args.runs:
             continue
-        counts = check_run(manifest, transcript, dataset)
+        counts = check_run(manifest, transcript, dataset, args.rules_now)
         capped |= counts["capped"]
         capped_cut |= counts["capped_cut"]
         cut.update(counts.pop("cut"))
@@ -117,10 +127,11 @@ def main(argv=None) -> int:
           f"the rule cuts {total['capped_cut']} of {total['capped']} completions that ran to their cap; the "
           f"{total['completions_cut']} completions it cuts took {total['model_hours_cut']} model-hours, at least "
           f"{total['model_hours_after_cut']} of them after the cut")
-    evaluate.write_json_atomic(OUT, {"rule": runaway.RULE, "min_block": runaway.MIN_BLOCK,
+    out = OUT.with_name("runaway-now.json") if args.rules_now else OUT
+    evaluate.write_json_atomic(out, {"rule": runaway.RULE, "min_block": runaway.MIN_BLOCK,
                                      "max_block": runaway.MAX_BLOCK, "repeats": runaway.REPEATS,
                                      "total": total, "runs": rows,
-                                     "command": "python bench/runaway_proof.py",
+                                     "command": "python bench/runaway_proof.py" + (" --rules-now" if args.rules_now else ""),
                                      "seconds": round(time.perf_counter() - started, 1)})
     return 0 if total["differ"] == 0 else 1
 
