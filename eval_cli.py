@@ -7,6 +7,7 @@ from pathlib import Path
 import backends
 import llm
 import plugins
+import sim
 from datagen import DataError
 from evaluate import (DEFAULT_MODEL, RECORDS, RUNS_DIR, RunError, evaluate_dataset, open_model, parse_shard,
                       run_name)
@@ -32,6 +33,9 @@ def register(subparsers) -> None:
     p.add_argument("--limit", type=int, help="only the first K tasks (by task id); may grow on resume")
     p.add_argument("--grammar", action="store_true", help="grammar-constrained decoding")
     p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules")
+    p.add_argument("--rule-options", metavar="NAMES", help=f"comma-separated rule options ({', '.join(sim.OPTIONS)}) "
+                   "instead of the rule set's defaults, or 'none' (docs/protocol-fidelity.md); e.g. the "
+                   "rules before unity: --rule-options " + ",".join(sim.VH_FIXES))
     p.add_argument("--stop-when-decided", action="store_true",
                    help="stop generating once the executor's outcome is decided: the same SR, Exe, "
                         "GCR and errors for a fraction of the calls and tokens (mldt.py)")
@@ -64,8 +68,14 @@ def cmd_eval(args) -> int:
             print(f"error: {err}", file=sys.stderr)
             return 2
         args.method = f"plugin-{planner.name}"
+    options = rule_options(args.rules, args.rule_options)
+    if options is None:
+        return 2
     name = run_name(args.method, args.model, args.adapter, args.demos, args.grammar, args.rules,
                     replay=bool(args.replay))
+    defaults = sim.DEFAULT_OPTIONS[args.rules]
+    name += "".join(f"-no-{o}" for o in sorted(defaults - set(options))) + \
+        "".join(f"-{o}" for o in sorted(set(options) - defaults))
     try:
         shard = parse_shard(args.shard) if args.shard else None
         if shard is not None and args.run_dir is None:
@@ -82,7 +92,7 @@ def cmd_eval(args) -> int:
                                        grammar=args.grammar, rules=args.rules, limit=args.limit,
                                        model=args.model, adapter=args.adapter, planner=planner,
                                        stop_when_decided=args.stop_when_decided, shard=shard,
-                                       parallel=args.parallel,
+                                       parallel=args.parallel, rule_options=options,
                                        order=not (args.no_order or args.planner))  # plugin code runs once
             everything += records
             print(summary_line(f"{dataset}/{args.method}", records) + f"\n  records: {run_dir / RECORDS}")
@@ -92,3 +102,17 @@ def cmd_eval(args) -> int:
         print(f"error: {err}", file=sys.stderr)
         return 2
     return 0
+
+
+def rule_options(rules: str, text: str | None) -> list[str] | None:
+    """The rule options --rule-options names (the rule set's defaults without it), or None after an
+    error message naming the unknown ones."""
+    if text is None:
+        return sorted(sim.DEFAULT_OPTIONS[rules])
+    names = [] if text.strip() == "none" else [n.strip() for n in text.split(",") if n.strip()]
+    unknown = sorted(set(names) - set(sim.OPTIONS))
+    if unknown:
+        print(f"error: --rule-options: unknown {', '.join(unknown)}; the options are {', '.join(sim.OPTIONS)} "
+              "(or 'none')", file=sys.stderr)
+        return None
+    return sorted(set(names))

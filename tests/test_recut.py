@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import pytest
 
+import cli
 import datagen
 import evaluate
 import llm
@@ -171,3 +172,13 @@ def test_manifest_planner_decides_with_the_manifests_options():
     manifest = next(m for m in shipped.values() if m["planner"].get("stop_when_decided"))
     planner = reproduce.manifest_planner(manifest)
     assert planner.decided_options == evaluate.run_rules(manifest["settings"])[1]
+
+
+def test_mldt_eval_takes_rule_options_and_records_them(tmp_path, capsys):
+    legacy = ",".join(sorted(sim.LEGACY_OPTIONS["mldt"]))
+    assert cli.main(["eval", "--dataset", "indistribution", "--method", "oracle", "--limit", "1",
+                     "--rule-options", legacy, "--run", str(tmp_path / "run")]) == 0
+    manifest, records = evaluate.load_run(tmp_path / "run")
+    assert manifest["settings"]["rule_options"] == records[0]["rule_options"] == sorted(legacy.split(","))
+    assert cli.main(["eval", "--dataset", "indistribution", "--method", "oracle", "--rule-options", "unity,fast"]) == 2
+    assert "unknown fast" in capsys.readouterr().err
