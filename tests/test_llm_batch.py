@@ -123,7 +123,8 @@ def test_parallel_replay_writes_the_sequential_records_in_the_same_order(tmp_pat
         return evaluate.evaluate_dataset(
             "novelscenes", "mldt", reproduce.replay_backend(transcript, manifest["backend"]), run_dir,
             model=manifest["settings"]["model"], adapter=manifest["settings"]["adapter"], progress=False,
-            load=lambda _: tasks, stop_when_decided=True, parallel=parallel, limit=len(tasks))
+            load=lambda _: tasks, stop_when_decided=True, parallel=parallel, limit=len(tasks),
+            rule_options=evaluate.run_rules(manifest["settings"])[1])
 
     one = replay(tmp_path / "one", 1)
     # The first task to do is held until the second has finished, so that a record written as its
@@ -149,17 +150,13 @@ def test_parallel_replay_writes_the_sequential_records_in_the_same_order(tmp_pat
 
 
 def _planner_and_backend(manifest, transcript):
-    import mldt
-    planner = mldt.make_planner("mldt", stop_when_decided="mldt")
-    return planner, reproduce.replay_backend(transcript, manifest["backend"])
+    return reproduce.manifest_planner(manifest), reproduce.replay_backend(transcript, manifest["backend"])
 
 
 def test_a_failing_task_in_a_parallel_run_keeps_the_records_before_it(tmp_path):
     manifest, transcript = shipped_row("noveltasks")
     tasks = datagen.load_tasks("noveltasks")[:6]
-    backend = reproduce.replay_backend(transcript, manifest["backend"])
-    import mldt
-    planner = mldt.make_planner("mldt", stop_when_decided="mldt")
+    planner, backend = _planner_and_backend(manifest, transcript)
     failing_prompts = {evaluate.first_prompt(tasks[3], planner, backend)}
 
     class FailsOnTask3:
@@ -171,7 +168,8 @@ def test_a_failing_task_in_a_parallel_run_keeps_the_records_before_it(tmp_path):
         def __getattr__(self, name):
             return getattr(backend, name)
 
-    settings = {"dataset": "noveltasks", "method": "mldt", "rules": "mldt"}
+    settings = {"dataset": "noveltasks", "method": "mldt", "rules": "mldt",
+                "rule_options": evaluate.run_rules(manifest["settings"])[1]}    # the row's, as it replays
     with pytest.raises(llm.LLMError, match="went away"):
         evaluate.run(tasks, planner, FailsOnTask3(), tmp_path, settings, progress=False, parallel=3)
     done = [r["task_id"] for r in evaluate.read_records(tmp_path / evaluate.RECORDS)]

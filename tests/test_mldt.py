@@ -228,7 +228,7 @@ def test_an_answer_that_repeats_its_prompt_is_parsed_after_the_last_copy():
             def complete(self, prompt, max_tokens, stop=(), grammar=None):
                 return super().complete(prompt, max_tokens, (), grammar)
         result = mldt.make_planner(method).plan(task, IgnoresStops(repeats))
-        assert result.plan == sim.oracle_plan(task.scene, task.goal)
+        assert result.plan == oracle.oracle_plan(task.scene, task.goal)
         assert "walk('bathroom(id:1)')" not in result.dropped
 
 

@@ -26,7 +26,7 @@ def _run(shipped, run_dir, shard=None):
     return evaluate.evaluate_dataset(
         DATASET, settings["method"], reproduce.replay_backend(transcript, manifest["backend"]), run_dir,
         demos=settings.get("demos", 0), limit=LIMIT, model=settings.get("model"), adapter=settings.get("adapter"),
-        progress=False, stop_when_decided=True, shard=shard)
+        progress=False, stop_when_decided=True, shard=shard, rule_options=evaluate.run_rules(settings)[1])
 
 
 def test_the_shards_split_the_tasks_and_merge_into_one_run(shipped, tmp_path):
