@@ -40,7 +40,7 @@ SETTINGS = {
     "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
     "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
     "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
-    "loop_stop": (_BOOL, None, None), "parallel": (_INT, 1, 256),
+    "loop_stop": (_BOOL, None, None), "parallel": (_INT, 1, 256), "prefix_cache": (_INT, 0, 1048576),
 }
 
 

@@ -34,6 +34,7 @@ from typing import Any, Callable, Mapping, Sequence
 
 import fetch
 import kit
+import llm_prefix
 import runaway
 from grammar import GrammarError
 
@@ -272,7 +273,8 @@ class LlamaBackend(Backend):
     `model` is an alias from fetch.MODELS (its sha256 is checked) or a path. `threads` is used for
     decoding and `threads_batch` for prompt processing (default: `default_threads()`, and
     threads_batch follows threads). Thread counts and n_batch do not change greedy outputs, so they
-    are not part of the identity.
+    are not part of the identity; nor does `prefix_cache` (MB of saved KV states restored by prefix,
+    llm_prefix.py; 0 turns it off), measured byte-identical.
     """
 
     def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,
@@ -280,13 +282,15 @@ class LlamaBackend(Backend):
                  threads_batch: int | None = None, n_batch: int = 512, temperature: float = 0.0,
                  top_k: int = 40, top_p: float = 0.95, min_p: float = 0.05, repeat_penalty: float = 1.0,
                  penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None,
-                 loop_stop: bool = True):
+                 loop_stop: bool = True, prefix_cache: int = llm_prefix.DEFAULT_MB):
         if n_ctx < 16:
             raise LLMError(f"n_ctx={n_ctx} is too small; use the model's context or a few thousand tokens")
         if penalty_last_n == 0 or penalty_last_n < -1:
             raise LLMError(f"penalty_last_n={penalty_last_n}: use -1 (whole context) or a positive count")
         if repeat_penalty <= 0 or temperature < 0:
             raise LLMError("repeat_penalty must be > 0 and temperature >= 0")
+        if isinstance(prefix_cache, bool) or not isinstance(prefix_cache, int) or prefix_cache < 0:
+            raise LLMError(f"prefix_cache={prefix_cache!r}: use a whole number of MB for saved KV states (0 turns it off)")
         path, expected, hint = _resolve_model(model, expected_sha256)
         _check_gguf(path, "model file", hint)
         sha = file_sha256(path)
@@ -316,6 +320,10 @@ class LlamaBackend(Backend):
             self._identity["loop_stop"] = runaway.RULE
         self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
         self._grammars: dict[str, Any] = {}
+        # saved KV states restored by prefix (llm_prefix.py); in the identity only if they could change answers
+        self._prefix = llm_prefix.PrefixCache(self.llama, prefix_cache) if prefix_cache else None
+        if prefix_cache and not llm_prefix.IDENTICAL:
+            self._identity["prefix_cache"] = prefix_cache
 
     def _load(self, path: Path, adapter: Path | None, scale: float, n_batch: int):
         load_key = (str(path.resolve()), str(adapter.resolve()) if adapter else None, scale, self.n_ctx,
@@ -407,6 +415,8 @@ class LlamaBackend(Backend):
                        temperature=self.sampling["temperature"], top_k=self.sampling["top_k"],
                        top_p=self.sampling["top_p"], min_p=self.sampling["min_p"],
                        repeat_penalty=self.sampling["repeat_penalty"])
+        if self._prefix is not None:
+            self._prefix.restore(tokens)
         try:
             if until is not None:
                 text, reason = self._stream(tokens, request, until)
@@ -418,6 +428,8 @@ class LlamaBackend(Backend):
             out = llama.create_completion(tokens, **request)
         finally:
             llama.__dict__.pop("_init_sampler", None)
+            if self._prefix is not None:
+                self._prefix.save()
         choice, usage = out["choices"][0], out["usage"]
         text, reason = choice["text"], choice["finish_reason"] or "stop"
         if self.loop_stop and (end := runaway.loop_end(text)) is not None:
@@ -471,6 +483,7 @@ class LlamaBackend(Backend):
         return text, reason
 
     def close(self):
+        self._prefix = None
         for load_key, llama in list(_LLAMAS.items()):
             if llama is self.llama:
                 del _LLAMAS[load_key]

@@ -291,6 +291,7 @@ class BatchedLlamaBackend(llm.Backend):
                 return llm._ask(self.sequential, prompt, max_tokens, stop, grammar, until)
         view = copy.copy(self.sequential)
         view.llama, view._identity = _BatchedLlama(self.sequential.llama, self._scheduler), self._identity
+        view._prefix = None              # the scheduler's slots reuse prefixes; the saved states are the Llama's
         return llm.LlamaBackend.complete(view, prompt, max_tokens, stop, grammar, until)
 
     def close(self):

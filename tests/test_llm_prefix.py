@@ -1,0 +1,109 @@
+"""Prefix reuse beyond consecutive calls (llm_prefix.py, the `prefix_cache=MB` setting): with the real
+model, prompts sharing a long prefix asked in non-consecutive order give with saved states restored
+what they give without, byte for byte (so the identity stays the same); the MB budget bounds what
+is kept; the batched decoder leaves the saved states alone; bad values are messages."""
+from __future__ import annotations
+
+import threading
+
+import pytest
+
+import backends
+import fetch
+import llm
+import llm_prefix
+from conftest import needs_model
+
+DEMOS = "".join(f"# task: grab cup(id:{i}) in kitchen(id:{i + 50})\ndef task():\nwalk('kitchen(id:{i + 50})')\n"
+                f"grab('cup(id:{i})')\n\n" for i in range(6))
+HEADER = "from actions import walk <obj>, grab <obj>, open <obj>, close <obj>\n\n" + DEMOS
+OTHER = "from action import grab <obj> in <obj>, put <obj> in <obj>\n\n# task goal: on_cup_table(id:9): 1\n"
+TWO_LINES = llm.Until("test-two-lines", lambda text: text.count("\n") >= 2)
+# (prompt, until): the header's prompts never follow one another, so only a saved state can serve them
+CALLS = [(HEADER + "# task: grab milk(id:5) in fridge(id:6)\ndef task():\n", None), (OTHER + "def task():\n", None),
+         (HEADER + "# task: grab pear(id:7) in bowl(id:8)\ndef task():\n", None), (OTHER + "# plan:\n", None),
+         (HEADER + "# task: grab pear(id:7) in bowl(id:9)\ndef task():\n", TWO_LINES)]
+
+
+def fields(c: llm.Completion) -> tuple:
+    return c.text, c.tokens_in, c.tokens_out, c.finish_reason, c.key
+
+
+def answers(backend, calls=CALLS, prefilled: list | None = None) -> list[tuple]:
+    """The completions of `calls` from an empty context (the backends share one Llama); the prompt
+    tokens each call prefilled (its first Llama.eval) go to `prefilled`."""
+    llama, evals = backend.llama, []
+    llama.reset()
+    out = []
+    llama.eval = lambda tokens: (evals.append(len(tokens)), type(llama).eval(llama, tokens))[1]
+    try:
+        for prompt, until in calls:
+            start = len(evals)
+            out.append(fields(llm._ask(backend, prompt, 24, ("# task:",), None, until)))
+            if prefilled is not None:
+                prefilled.append(evals[start])
+    finally:
+        del llama.eval
+    return out
+
+
+@pytest.fixture(scope="module")
+def off():
+    return llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=0)
+
+
+@needs_model
+def test_restored_prefixes_give_the_same_completions_and_identity(off):
+    on = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=64)
+    assert on.llama is off.llama
+    plain_prefill, prefill = [], []
+    plain = answers(off, prefilled=plain_prefill)
+    assert answers(on, prefilled=prefill) == plain
+    assert all(text.strip() for text, *_ in plain)
+    assert on._prefix.restores == 3                  # the 3rd, 4th and 5th calls, from the 1st's, 2nd's and 3rd's states
+    header = len(on.tokenize(HEADER))
+    assert prefill[:2] == plain_prefill[:2] and all(p < 20 for p in (prefill[2], prefill[4]))
+    assert plain_prefill[2] > header and plain_prefill[4] > header
+    assert (on.identity() == off.identity()) == llm_prefix.IDENTICAL
+
+
+@needs_model
+def test_a_state_over_the_budget_is_not_kept(off):
+    # 2 MB: a header call's cells (about 300 tokens, 23 KB each) do not fit, the short call's do
+    small = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=2)
+    assert answers(small, CALLS[:3]) == answers(off, CALLS[:3])
+    assert small._prefix.restores == 0
+    assert len(small._prefix.saved) == 1 and 0 < small._prefix.size() <= 2 * 2**20
+
+
+@needs_model
+def test_batched_calls_leave_the_saved_states_alone(off):
+    import llm_batch
+    batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, threads=1, prefix_cache=64)
+    try:
+        out: list = [None, None]
+
+        def one(index):
+            out[index] = fields(batched.complete(CALLS[index * 2][0], 24, ("# task:",)))
+
+        workers = [threading.Thread(target=one, args=(i,)) for i in range(2)]
+        for worker in workers:
+            worker.start()
+        for worker in workers:
+            worker.join()
+        assert out == [answers(off, [CALLS[0]])[0], answers(off, [CALLS[2]])[0]]
+        assert not batched.sequential._prefix.saved
+    finally:
+        batched.close()
+
+
+@pytest.mark.parametrize("spec, value, fragment", [
+    ("smollm2-135m", -1, "prefix_cache=-1 is not allowed: prefix_cache takes an integer from 0"),
+    ("smollm2-135m", True, "prefix_cache=true is not allowed"),
+    ("http://127.0.0.1:9/v1", 64, "HTTPBackend does not take prefix_cache"),
+])
+def test_bad_prefix_cache_settings_are_messages(spec, value, fragment):
+    with pytest.raises(llm.LLMError, match=fragment):
+        backends.open_backend(spec, prefix_cache=value)
+    with pytest.raises(llm.LLMError, match="prefix_cache=-5: use a whole number of MB"):
+        llm.LlamaBackend(prefix_cache=-5)
