@@ -94,7 +94,8 @@ def bench_threads(repeats: int) -> dict:
     long_prompt = prompt(QUERIES[0], demos=3)
     out = {}
     for threads in (1, 2):
-        backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, threads=threads, threads_batch=threads)
+        backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, threads=threads, threads_batch=threads,
+                                   prefix_cache=0)    # cold means cold: no saved state restored
         prefill, decode, walls = [], [], []
         for _ in range(repeats):
             say(f"threads={threads}")
@@ -273,7 +274,7 @@ def main(argv=None) -> int:
     results["threads"] = bench_threads(args.repeats)
     say("transcripts")
     results["transcripts"] = bench_transcripts()
-    backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096)
+    backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, prefix_cache=0)   # the previous call's prefix only
     results["default_threads"] = backend.threads
     results["prefix_reuse"] = bench_prefix(backend, args.repeats)
     results["overhead"] = bench_overhead(backend, args.repeats)
