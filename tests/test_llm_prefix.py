@@ -52,15 +52,22 @@ def off():
     return llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=0)
 
 
+@pytest.fixture(scope="module")
+def plain(off):
+    """CALLS answered without saved states, and the prompt tokens each prefilled."""
+    prefilled: list = []
+    return answers(off, prefilled=prefilled), prefilled
+
+
 @needs_model
-def test_restored_prefixes_give_the_same_completions_and_identity(off):
+def test_restored_prefixes_give_the_same_completions_and_identity(off, plain):
     on = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=64)
     assert on.llama is off.llama
-    plain_prefill, prefill = [], []
-    plain = answers(off, prefilled=plain_prefill)
+    plain, plain_prefill = plain
+    prefill: list = []
     assert answers(on, prefilled=prefill) == plain
     assert all(text.strip() for text, *_ in plain)
-    assert on._prefix.restores == 3                  # the 3rd, 4th and 5th calls, from the 1st's, 2nd's and 3rd's states
+    assert on._prefix.restores == 3          # the 3rd, 4th and 5th calls, from the 1st, 2nd and 3rd states
     header = len(on.tokenize(HEADER))
     assert prefill[:2] == plain_prefill[:2] and all(p < 20 for p in (prefill[2], prefill[4]))
     assert plain_prefill[2] > header and plain_prefill[4] > header
@@ -68,10 +75,10 @@ def test_restored_prefixes_give_the_same_completions_and_identity(off):
 
 
 @needs_model
-def test_a_state_over_the_budget_is_not_kept(off):
+def test_a_state_over_the_budget_is_not_kept(plain):
     # 2 MB: a header call's cells (about 300 tokens, 23 KB each) do not fit, the short call's do
     small = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=2)
-    assert answers(small, CALLS[:3]) == answers(off, CALLS[:3])
+    assert answers(small, CALLS[:3]) == plain[0][:3]
     assert small._prefix.restores == 0
     assert len(small._prefix.saved) == 1 and 0 < small._prefix.size() <= 2 * 2**20
 
@@ -81,17 +88,18 @@ def test_batched_calls_leave_the_saved_states_alone(off):
     import llm_batch
     batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, threads=1, prefix_cache=64)
     try:
+        expected = answers(off, [CALLS[1], CALLS[3]])     # leaves cells in the Llama the saved states are of
         out: list = [None, None]
 
         def one(index):
-            out[index] = fields(batched.complete(CALLS[index * 2][0], 24, ("# task:",)))
+            out[index] = fields(batched.complete(CALLS[index * 2 + 1][0], 24, ("# task:",)))
 
         workers = [threading.Thread(target=one, args=(i,)) for i in range(2)]
         for worker in workers:
             worker.start()
         for worker in workers:
             worker.join()
-        assert out == [answers(off, [CALLS[0]])[0], answers(off, [CALLS[2]])[0]]
+        assert out == expected
         assert not batched.sequential._prefix.saved
     finally:
         batched.close()
