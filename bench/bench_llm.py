@@ -182,7 +182,7 @@ def bench_decoding_options(backend, repeats: int) -> dict:
     text = prompt(QUERIES[0], demos=3)
     names = "fridge milk kitchencabinet plate kitchentable stove microwave sink cupcake wineglass".split()
     objects = [(name, 100 + 13 * k + i) for k in range(6) for i, name in enumerate(names)]
-    penalised = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=backend.n_ctx, repeat_penalty=1.1)
+    penalised = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=backend.n_ctx, repeat_penalty=1.1, prefix_cache=0)
     variants = {"plain": (backend, None), "repeat_penalty_1.1_whole_context": (penalised, None),
                 "grammar_60_objects": (backend, grammar.action_grammar(objects))}
     out = {}
