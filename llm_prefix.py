@@ -79,17 +79,15 @@ class PrefixCache:
         """Save the context's cells (the tokens now in it), dropping saved states they extend."""
         llama = self.llama
         held = llama._input_ids.copy()
-        if len(held) == 0 or any(shared_prefix(old, held) == len(held) for old, _ in self.saved.values()):
-            return                     # nothing new: a saved state holds these tokens already
+        size = self._c.llama_state_seq_get_size(llama._ctx.ctx, 0)
+        if len(held) == 0 or size > self.capacity or \
+                any(shared_prefix(old, held) == len(held) for old, _ in self.saved.values()):
+            return                     # nothing to keep, too big, or a saved state holds these tokens already
+        data = (ctypes.c_uint8 * size)()
+        if self._c.llama_state_seq_get_data(llama._ctx.ctx, data, size, 0) != size:
+            return
         for name in [name for name, (old, _) in self.saved.items() if shared_prefix(old, held) == len(old)]:
             del self.saved[name]       # every prompt shares at least as much with the longer one
-        size = self._c.llama_state_seq_get_size(llama._ctx.ctx, 0)
-        if size > self.capacity:
-            return
-        data = (ctypes.c_uint8 * size)()
-        got = self._c.llama_state_seq_get_data(llama._ctx.ctx, data, size, 0)
-        if got != size:
-            return
         self.saved[held.tobytes()] = (held, data)
         while self.size() > self.capacity:
             self.saved.popitem(last=False)
