@@ -94,7 +94,8 @@ def bench_threads(repeats: int) -> dict:
     long_prompt = prompt(QUERIES[0], demos=3)
     out = {}
     for threads in (1, 2):
-        backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, threads=threads, threads_batch=threads)
+        backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, threads=threads, threads_batch=threads,
+                                   prefix_cache=0)    # cold means cold: no saved state restored
         prefill, decode, walls = [], [], []
         for _ in range(repeats):
             say(f"threads={threads}")
@@ -181,7 +182,7 @@ def bench_decoding_options(backend, repeats: int) -> dict:
     text = prompt(QUERIES[0], demos=3)
     names = "fridge milk kitchencabinet plate kitchentable stove microwave sink cupcake wineglass".split()
     objects = [(name, 100 + 13 * k + i) for k in range(6) for i, name in enumerate(names)]
-    penalised = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=backend.n_ctx, repeat_penalty=1.1)
+    penalised = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=backend.n_ctx, repeat_penalty=1.1, prefix_cache=0)
     variants = {"plain": (backend, None), "repeat_penalty_1.1_whole_context": (penalised, None),
                 "grammar_60_objects": (backend, grammar.action_grammar(objects))}
     out = {}
@@ -273,7 +274,7 @@ def main(argv=None) -> int:
     results["threads"] = bench_threads(args.repeats)
     say("transcripts")
     results["transcripts"] = bench_transcripts()
-    backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096)
+    backend = llm.LlamaBackend(fetch.DEFAULT_MODEL, n_ctx=4096, prefix_cache=0)   # the previous call's prefix only
     results["default_threads"] = backend.threads
     results["prefix_reuse"] = bench_prefix(backend, args.repeats)
     results["overhead"] = bench_overhead(backend, args.repeats)
