@@ -1,6 +1,6 @@
 """What a change of the `mldt` rules does to the shipped rows: every shipped run is replayed from its
-transcript (as `make reproduce` does) under the rules its manifest was scored with (`rule_options`,
-else rules.LEGACY_OPTIONS) and under new ones (default: today's defaults, with UNITY), and per row the
+transcript (as `make reproduce` does) under the rules before UNITY (rules.LEGACY_OPTIONS, what every
+row was first scored with) and under new ones (default: today's defaults, with UNITY), and per row the
 script counts the tasks whose outcome (success, executable, error type) changes and the tasks that
 would need model completions that the transcript store does not hold. The new rules are replayed as
 a rerun of the row would make its calls: with the runaway stop (runaway.py, shown not to change an
@@ -43,12 +43,14 @@ def outcome(task, planner, backend, options):
 
 def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None, options=NEW) -> dict:
     settings = manifest["settings"]
-    old_options = evaluate.run_rules(settings)[1]
-    old_planner = reproduce.manifest_planner(manifest)
+    old_options = sorted(rules.LEGACY_OPTIONS["mldt"])
     cut = manifest["planner"].get("stop_when_decided")
-    new_planner = mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
-                                    grammar=settings.get("grammar", False),
-                                    **({"stop_when_decided": cut, "decided_options": options} if cut else {}))
+
+    def planner(decide_with):
+        return mldt.make_planner(settings["method"], demos=settings.get("demos", 0),
+                                 grammar=settings.get("grammar", False),
+                                 **({"stop_when_decided": cut, "decided_options": decide_with} if cut else {}))
+    old_planner, new_planner = planner(old_options), planner(list(options))
     old_backend = reproduce.replay_backend(transcript, manifest["backend"])
     new_backend = reproduce.replay_backend(transcript, {**manifest["backend"], "loop_stop": runaway.RULE})
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
