@@ -70,6 +70,25 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
             "executable_new": new_exe, "with_name_mismatch": mismatched}
 
 
+def pooled_table(out: dict) -> str:
+    """Per row, over its sets: tasks, outcome changed, needing completions, SR % and Exe % old -> new
+    (over the tasks that replay), as a Markdown table."""
+    rows: dict = {}
+    for key, row in out.items():
+        pooled = rows.setdefault(key.split("/")[0], dict.fromkeys(
+            ("tasks", "changed", "missing", "success_old", "success_new", "executable_old", "executable_new"), 0))
+        for field in pooled:
+            pooled[field] += len(row[field]) if isinstance(row[field], list) else row[field]
+    lines = ["| row | tasks | outcome changed | need completions | SR % old -> new | Exe % old -> new |",
+             "|---|---|---|---|---|---|"]
+    for name, p in sorted(rows.items()):
+        done = p["tasks"] - p["missing"] or 1
+        lines.append(f"| {name} | {p['tasks']} | {p['changed']} | {p['missing']} | "
+                     f"{100 * p['success_old'] / done:.2f} -> {100 * p['success_new'] / done:.2f} | "
+                     f"{100 * p['executable_old'] / done:.2f} -> {100 * p['executable_new'] / done:.2f} |")
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--limit", type=int, help="first N tasks of each row")
@@ -94,6 +113,7 @@ def main(argv=None) -> int:
               f"{row['with_name_mismatch']}", flush=True)
         if args.list and (row["changed"] or row["missing"]):
             print(f"  changed: {' '.join(row['changed'])}\n  missing: {' '.join(row['missing'])}")
+    print(pooled_table(out))
     path = ROOT / "results" / "bench" / f"rules_impact{'-' + args.new.replace(',', '+') if args.new else ''}.json"
     path.parent.mkdir(parents=True, exist_ok=True)
     evaluate.write_json_atomic(path, out)
