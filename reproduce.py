@@ -235,11 +235,12 @@ def tuned_plan(model: str = evaluate.DEFAULT_MODEL, adapters: Path = ADAPTERS_DI
                  if (path := adapters / f"{stem}-{method}.gguf").is_file())
 
 
-def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters: Path = ADAPTERS_DIR) -> tuple:
+def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters: Path = ADAPTERS_DIR,
+              model: str = evaluate.DEFAULT_MODEL) -> tuple:
     """The rows `mldt reproduce --live` runs: all, the oracle and the rows with demos (LIVE_PLAN), or
-    the fine-tuned rows (`tuned_plan`), keeping only `methods` where given."""
-    plan = {"all": LIVE_PLAN + tuned_plan(adapters=adapters), "demos": LIVE_PLAN,
-            "tuned": tuned_plan(adapters=adapters)}[rows]
+    the fine-tuned rows (`tuned_plan`: the adapters of `model`), keeping only `methods` where given."""
+    tuned = tuned_plan(model, adapters=adapters)
+    plan = {"all": LIVE_PLAN + tuned, "demos": LIVE_PLAN, "tuned": tuned}[rows]
     if methods:
         plan = tuple(entry for entry in plan if entry[0] in methods)
     if not plan:
@@ -415,6 +416,9 @@ def register(subparsers) -> None:
                    help="live model calls compared per spot-checked task (default: 1 for the rows with "
                         f"demos, {SPOT_CALLS} for fine-tuned MLDT; see reproduce.SPOT_PLAN)")
     p.add_argument("--limit", type=int, help="with --live: only the first K tasks per set")
+    p.add_argument("--model", default=evaluate.DEFAULT_MODEL,
+                   help=f"with --live: the model alias (default {evaluate.DEFAULT_MODEL}; e.g. gemma3-270m, "
+                        "whose rows get their own transcript store)")
     p.add_argument("--rows", choices=("all", "demos", "tuned"), default="all",
                    help="with --live: every row (default), only the oracle and the rows with N=3 demos "
                         "(LIVE_PLAN), or only the fine-tuned rows (the shipped adapters, no demos)")
@@ -464,7 +468,7 @@ def cmd_reproduce(args) -> int:
             raise RunError("--no-report goes with --live (the other commands exist to build the report)")
         if args.parallel < 1:
             raise RunError(f"--parallel {args.parallel}: give a whole number of tasks >= 1")
-        plan = live_plan(args.rows, args.methods) if args.live else None
+        plan = live_plan(args.rows, args.methods, model=args.model) if args.live else None
         if args.live or args.ship:
             adapters = None if plan is None else [entry[2] for entry in plan if len(entry) > 2]
             for path in retire_stale(only=adapters):
@@ -473,7 +477,7 @@ def cmd_reproduce(args) -> int:
             print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             return 0
         if args.live:
-            dirs, check = live_run(plan, limit=args.limit, parallel=args.parallel), None
+            dirs, check = live_run(plan, model=args.model, limit=args.limit, parallel=args.parallel), None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             if args.no_report:

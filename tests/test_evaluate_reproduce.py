@@ -236,6 +236,8 @@ def test_the_live_plan_picks_rows_and_methods(tmp_path):
     tuned = ("react", 0, str(tmp_path / "smollm2-135m-react.gguf"))
     assert reproduce.live_plan("all", adapters=tmp_path) == reproduce.LIVE_PLAN + (tuned,)
     assert reproduce.live_plan("demos", ["react", "oracle"], adapters=tmp_path) == (("oracle", 0), ("react", 3))
+    with pytest.raises(reproduce.RunError, match="no adapters"):       # none trained for another model yet
+        reproduce.live_plan("tuned", adapters=tmp_path, model="gemma3-270m")
     assert reproduce.live_plan("tuned", ["react"], adapters=tmp_path) == (tuned,)
     with pytest.raises(evaluate.RunError, match="no tuned rows for --methods mldt"):
         reproduce.live_plan("tuned", ["mldt"], adapters=tmp_path)
@@ -310,15 +312,15 @@ def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
     calls, plan = [], (("react", 3), ("react", 0, "adapters/smollm2-135m-react.gguf"))
     monkeypatch.setattr(reproduce, "retire_stale", lambda only: calls.append(("retire", only)) or [])
     monkeypatch.setattr(reproduce, "live_run",
-                        lambda plan, limit, parallel: calls.append(("live", plan, limit, parallel)) or [])
+                        lambda plan, model, limit, parallel: calls.append(("live", plan, model, limit, parallel)) or [])
     monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
-    monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods: plan)
+    monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods, model: plan)
     import report
     monkeypatch.setattr(report, "build_report", lambda *a, **k: pytest.fail("the report was rebuilt"))
     assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2",
                            "--parallel", "3"]) == 0
     # only the adapters of the rows it runs are checked for a retraining
-    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, 2, 3), "ship"]
+    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, "smollm2-135m", 2, 3), "ship"]
     assert "report not rebuilt" in capsys.readouterr().out
     assert reproduce.main(["--no-report"]) == 2
     assert "--no-report goes with --live" in capsys.readouterr().err
