@@ -36,6 +36,7 @@ from typing import Sequence
 
 import datagen
 import evaluate
+import fetch
 import llm
 import mldt
 import report
@@ -222,6 +223,25 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
             if progress:
                 print(f"spot check {name}/{dataset}: {checker.matched}/{checker.compared} completions match",
                       file=sys.stderr)
+    return totals
+
+
+# The other models' spot check, where the model file is here and rows of it ship: entries as spot_plan's.
+OTHER_SPOT_PLANS = {"gemma3-270m": (("mldt", 3, None, ("indistribution",), 1),)}
+
+
+def spot_check_models(tasks_per_dataset: int = 1, calls_per_task: int | None = None,
+                      transcripts: Path = TRANSCRIPTS_DIR) -> dict:
+    """`spot_check` of the default model, then of each model of OTHER_SPOT_PLANS that is fetched and
+    verified (`make model MODEL=...`; skipped otherwise), their figures added up."""
+    totals = spot_check(tasks_per_dataset, calls_per_task=calls_per_task, transcripts=transcripts)
+    for model, plan in OTHER_SPOT_PLANS.items():
+        if fetch.verify(fetch.MODELS[model]) is not None:
+            continue
+        more = spot_check(tasks_per_dataset, model=model, methods=plan, transcripts=transcripts)
+        for field in ("compared", "matched", "tasks", "runs"):
+            totals[field] += more[field]
+        totals["mismatches"] += more["mismatches"][: max(0, 5 - len(totals["mismatches"]))]
     return totals
 
 
@@ -486,7 +506,7 @@ def cmd_reproduce(args) -> int:
         else:
             shutil.rmtree(REPRODUCE_DIR, ignore_errors=True)
             dirs = oracle_runs(REPRODUCE_DIR) + replay_shipped(REPRODUCE_DIR)
-            check = spot_check(args.spot, calls_per_task=args.spot_calls) if args.spot > 0 else None
+            check = spot_check_models(args.spot, calls_per_task=args.spot_calls) if args.spot > 0 else None
     except (RunError, llm.LLMError, DataError, OSError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
