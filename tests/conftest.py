@@ -23,6 +23,7 @@ import llm
 import mldt
 import oracle
 import sim
+import transcripts
 
 
 # --- tiny tasks, and a backend that answers them perfectly ----------------------------------------
@@ -344,3 +345,14 @@ def held_lock(run_dir: Path):
     finally:
         holder.kill()
         holder.wait()
+
+
+def transcript_store(tmp_path: Path, identity: dict, entries) -> "transcripts.TranscriptStore":
+    """A store at tmp_path/t.jsonl.gz holding, for `identity`, one completion (max_tokens 64) per entry
+    (prompt, text, finish_reason, until or None)."""
+    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
+    ident_id = store.add_identity(identity)
+    for prompt, text, reason, until in entries:
+        key = llm.transcript_key(identity, prompt, 64, (), None, until)
+        store.add(key, ident_id, prompt, 64, (), None, llm.Completion(text, 3, 40, 1.5, reason, key))
+    return store

@@ -16,6 +16,7 @@ import rules
 import runaway
 import sim
 import transcripts
+from conftest import transcript_store
 from runaway import MIN_SPAN
 
 IDENTITY = {"kind": "llama.cpp", "model": "m.gguf", "n_ctx": 64}
@@ -23,12 +24,7 @@ LINES = "a\nb\nc\nd\n"
 
 
 def _store(tmp_path, entries, identity=IDENTITY):
-    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
-    ident = store.add_identity(identity)
-    for prompt, text, reason, until in entries:
-        key = llm.transcript_key(identity, prompt, 64, (), None, until)
-        store.add(key, ident, prompt, 64, (), None, llm.Completion(text, 3, 9, 1.5, reason, key))
-    return store
+    return transcript_store(tmp_path, identity, entries)
 
 
 def lines_until(count: int, name: str | None = None) -> llm.Until:

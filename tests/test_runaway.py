@@ -15,6 +15,7 @@ import backends
 import llm
 import transcripts
 import runaway
+from conftest import transcript_store
 from runaway import MIN_SPAN, loop_end
 
 needs_model = pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
@@ -71,21 +72,12 @@ def test_what_the_demos_show_a_model_is_never_cut():
             assert loop_end(demo) is None, (pool, demo[:200])
 
 
-def _store_with(tmp_path, identity, entries):
-    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
-    ident_id = store.add_identity(identity)
-    for prompt, text, reason, until in entries:
-        key = llm.transcript_key(identity, prompt, 64, (), None, until)
-        store.add(key, ident_id, prompt, 64, (), None, llm.Completion(text, 3, 40, 1.5, reason, key))
-    return store
-
-
 def test_a_replay_with_the_stop_answers_from_full_completions_cut(tmp_path):
     full = {"kind": "llama.cpp", "model": "m.gguf", "n_ctx": 64}
     looped = "# plan\n" + LINE * 40
     decided_at_loop = "abcdefg\n" * (MIN_SPAN // 8)       # the loop ends with the newline that decides
     until = llm.Until("u", lambda text: False)
-    store = _store_with(tmp_path, full, [("p1", looped, "length", None), ("p2", "walk kitchen\n", "stop", None),
+    store = transcript_store(tmp_path, full, [("p1", looped, "length", None), ("p2", "walk kitchen\n", "stop", None),
                                          ("p3", decided_at_loop, "decided", until)])
     replay = transcripts.ReplayBackend(store, identity={**full, "loop_stop": runaway.RULE})
     cut = replay.complete("p1", 64)
