@@ -57,14 +57,14 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = 
         settings = {**settings, "rule_options": options}
     planner = reproduce.manifest_planner({**manifest, "settings": settings})
     shipped = reproduce.replay_backend(transcript, manifest["backend"])
-    counts = {"tasks": 0, "touched": 0, "identical": 0, "differ": [], "missing": [],
+    counts = {"tasks": 0, "touched": 0, "identical": 0, "differ": [], "missing": [], "not_replayed": [],
               "capped": set(), "capped_cut": set(), "cut": {}, "chars": 0, "chars_saved": 0}
     for task in datagen.load_tasks(dataset)[: settings.get("limit")]:
         counts["tasks"] += 1
         try:
             full = evaluate.run_task(task, planner, shipped, rules, options)
         except llm.TranscriptMissing:         # under other rules than the row's: a cut that now goes on
-            counts["missing"].append(task.task_id)
+            counts["not_replayed"].append(task.task_id)
             continue
         ends = [runaway.loop_end(o["text"] or "") for o in full["outputs"]]
         for output, end in zip(full["outputs"], ends):
@@ -72,7 +72,8 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = 
             counts["chars"] += len(text)
             counts["chars_saved"] += len(text) - end if end is not None else 0
             if end is not None:
-                counts["cut"][output["key"]] = (shipped.store.get(output["key"])["seconds"], 1 - end / len(text))
+                stored = shipped.store.get(output["key"]) or {}      # None: a re-cut under --rules-now
+                counts["cut"][output["key"]] = (stored.get("seconds", 0.0), 1 - end / len(text))
             if output["finish_reason"] == "length":
                 counts["capped"].add(output["key"])
                 if end is not None:
@@ -99,7 +100,7 @@ def main(argv=None) -> int:
     parser.add_argument("--rules-now", action="store_true", help="score under today's rule defaults")
     args = parser.parse_args(argv)
     started = time.perf_counter()
-    rows, total = {}, {"touched": 0, "identical": 0, "missing": 0, "differ": 0}
+    rows, total = {}, {"touched": 0, "identical": 0, "missing": 0, "differ": 0, "not_replayed": 0}
     capped, capped_cut, cut = set(), set(), {}
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
         if args.runs and name not in args.runs:
@@ -123,10 +124,12 @@ def main(argv=None) -> int:
                  model_hours_cut=round(sum(s for s, _ in cut.values()) / 3600, 2),
                  model_hours_after_cut=round(sum(s * share for s, share in cut.values()) / 3600, 2))
     print(f"runaway rule {runaway.RULE}: {total['identical']} of {checked} tasks identical in outcome "
-          f"({total['touched']} tasks touched, {total['missing']} need completions the transcripts lack); "
-          f"the rule cuts {total['capped_cut']} of {total['capped']} completions that ran to their cap; the "
-          f"{total['completions_cut']} completions it cuts took {total['model_hours_cut']} model-hours, at least "
-          f"{total['model_hours_after_cut']} of them after the cut")
+          f"({total['touched']} tasks touched, {total['missing']} need completions the transcripts lack; "
+          f"{total['not_replayed']} tasks not replayed in full under these rules); "
+          f"the rule cuts {total['capped_cut']} of {total['capped']} completions that ran to their cap" +
+          ("" if args.rules_now else    # re-cut completions have no stored time of their own
+           f"; the {total['completions_cut']} completions it cuts took {total['model_hours_cut']} model-hours, "
+           f"at least {total['model_hours_after_cut']} of them after the cut"))
     out = OUT.with_name("runaway-now.json") if args.rules_now else OUT
     evaluate.write_json_atomic(out, {"rule": runaway.RULE, "min_block": runaway.MIN_BLOCK,
                                      "max_block": runaway.MAX_BLOCK, "repeats": runaway.REPEATS,
