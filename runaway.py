@@ -66,8 +66,22 @@ class LoopWatch:
 
 
 def loop_end(text: str) -> int | None:
-    """The length of the shortest prefix of `text` that ends in a loop, or None."""
-    return LoopWatch().feed(text)
+    """The length of the shortest prefix of `text` that ends in a loop, or None: what LoopWatch
+    finds fed the whole text, computed a block length at a time over the whole text (a replay cuts
+    every recorded completion, so this is the fast path; tests/test_runaway.py checks they agree)."""
+    if len(text) < MIN_SPAN:                  # a loop spans MIN_SPAN characters at least
+        return None
+    codes = np.frombuffer(text.encode("utf-32-le"), dtype=np.uint32)
+    positions = np.arange(len(codes))
+    best = None
+    for block in range(MIN_BLOCK, min(MAX_BLOCK, len(codes) - 1) + 1):
+        same = codes[block:] == codes[:-block]           # same[j]: character j + block repeats j
+        # the run of repeats ending at j: j minus the last j' <= j where the character did not repeat
+        last_break = np.maximum.accumulate(np.where(same, -1, positions[:len(same)]))
+        hits = np.flatnonzero(positions[:len(same)] - last_break >= max((REPEATS - 1) * block, MIN_SPAN - block))
+        if len(hits) and (best is None or hits[0] + block + 1 < best):
+            best = int(hits[0]) + block + 1
+    return best
 
 
 def cut(text: str) -> tuple[str, bool]:

@@ -404,7 +404,8 @@ class ReplayBackend(Backend):
         checks = [(until, False)] + [(Until(name, until.check), True) for name in until.earlier] if until else [(None, False)]
         for index, (asked, recut) in enumerate(checks):
             for identity in identities[1:] if index == 0 else identities:
-                record = self.store.get(transcript_key(identity, prompt, max_tokens, stop, grammar, asked))
+                key = transcript_key(identity, prompt, max_tokens, stop, grammar, asked)
+                record = self.store.get(key) if key in self.store else None    # no rescan per miss
                 if record is not None and "error" in record:
                     return record
                 if record is not None and (derived := derive(record, until if recut else None, loop)):
