@@ -401,15 +401,18 @@ class ReplayBackend(Backend):
         loop = "loop_stop" in self._identity
         identities = [self._identity] + ([{k: v for k, v in self._identity.items() if k != "loop_stop"}]
                                          if loop else [])
-        checks = [(until, False)] + [(Until(name, until.check), True) for name in until.earlier] if until else [(None, False)]
-        for index, (asked, recut) in enumerate(checks):
-            for identity in identities[1:] if index == 0 else identities:
-                key = transcript_key(identity, prompt, max_tokens, stop, grammar, asked)
-                record = self.store.get(key) if key in self.store else None    # no rescan per miss
-                if record is not None and "error" in record:
-                    return record
-                if record is not None and (derived := derive(record, until if recut else None, loop)):
-                    return derived
+        # (identity, the check it recorded under, whether to re-cut): the same check without the
+        # stop, then every earlier check with and without it (the caller looked up the exact key)
+        candidates = [(identity, until, False) for identity in identities[1:]]
+        candidates += [(identity, Until(name, until.check), True)
+                       for name in (until.earlier if until else ()) for identity in identities]
+        for identity, asked, recut in candidates:
+            key = transcript_key(identity, prompt, max_tokens, stop, grammar, asked)
+            record = self.store.get(key) if key in self.store else None    # no rescan per miss
+            if record is not None and "error" in record:
+                return record
+            if record is not None and (derived := derive(record, until if recut else None, loop)):
+                return derived
         return None
 
     def close(self):
