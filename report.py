@@ -22,6 +22,7 @@ from typing import Sequence
 
 import datagen
 import evaluate
+import fetch
 import pages
 import sim
 from evaluate import DATASETS
@@ -35,6 +36,9 @@ METHOD_ORDER = ("oracle",) + LLM_METHODS       # rows: the upper bound first, th
 ABLATIONS = ("mldt", "mldt-goal", "mldt-task")
 PALETTE = ("#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1",
            "#ff9da7", "#9c755f", "#bab0ac")
+NO_MODEL = "no model"
+KNOWN_MODELS = {Path(m.filename).stem: m for m in fetch.MODELS.values()}   # file stem -> registry entry
+HEAD = ["method", "model", "configuration"]
 ONLY_A_FIGURE = ("The paper gives these results only as a figure, without numbers; "
                  "only the kit's values are shown.")
 
@@ -49,7 +53,7 @@ def config_label(manifest: dict) -> str:
     """What a run's numbers belong to apart from method and dataset: model, adapter, demos, grammar."""
     backend, settings = manifest["backend"], manifest["settings"]
     if backend.get("kind") in (None, "none"):
-        return "no model"
+        return NO_MODEL
     model = Path(str(backend.get("model") or settings.get("model") or backend.get("kind"))).name
     model = model[:-5] if model.endswith(".gguf") else model
     parts = [model]
@@ -96,9 +100,33 @@ def gather(run_dirs: Sequence[str | os.PathLike]) -> dict:
     return cells
 
 
+def model_of(key) -> str:
+    """The model file (without .gguf) a row ran, the first part of its configuration."""
+    return key[1].split(", ")[0]
+
+
+def model_label(model: str) -> str:
+    """A model file as rows name it: the registry's family and size ("Gemma 3 270M"), else the file."""
+    known = KNOWN_MODELS.get(model)
+    return known.label if known else ("-" if model == NO_MODEL else model)
+
+
 def ordered_keys(cells: dict) -> list[tuple[str, str]]:
+    """Rows by method, then by model size (the smaller model first), then configuration; so each
+    method's rows of the two models stand side by side."""
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
-    return sorted(cells, key=lambda k: (rank.get(k[0], len(rank)), k[0], k[1]))
+    return sorted(cells, key=lambda k: (rank.get(k[0], len(rank)), k[0], ordered_model(model_of(k)), k[1]))
+
+
+def ordered_model(model: str) -> tuple:
+    """Known models by size, then other files by name."""
+    known = KNOWN_MODELS.get(model)
+    return (known.params_m, "") if known else (math.inf, model)
+
+
+def row_head(key) -> list[str]:
+    """The first cells of a row of every table: method, model (family and size), configuration."""
+    return [key[0], model_label(model_of(key)), key[1]]
 
 
 def pooled(cells: dict, key, datasets: Sequence[str] = DATASETS) -> list[dict]:
@@ -149,28 +177,33 @@ def coverage_note(cells: dict, key) -> str:
 
 def table2(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
     """SR / Exe pooled over the four sets per method and configuration, the paper's Table 2 beside."""
-    header = ["method", "configuration", "SR / Exe (ours, pooled)"] \
+    header = HEAD + ["SR / Exe (ours, pooled)"] \
         + [f"{m} (paper, fine-tuned)" for m in paper["table2"]["models"]]
     rows = []
     for key in ordered_keys(cells):
         paper_row = paper["table2"]["rows"].get(key[0])
-        rows.append([key[0], key[1], sr_exe(pooled(cells, key)) + coverage_note(cells, key)]
+        rows.append(row_head(key) + [sr_exe(pooled(cells, key)) + coverage_note(cells, key)]
                     + ([f"{fmt(s)} / {fmt(e)}" for s, e in paper_row] if paper_row
                        else ["-"] * len(paper["table2"]["models"])))
     return header, rows
 
 
+def table3_keys(cells: dict) -> list:
+    """The rows of the paper's Table-3 setting: retrieved demos, no adapter."""
+    def setting(key):
+        return next(iter(cells[key].values()))["manifest"]["settings"]
+    return [k for k in ordered_keys(cells)
+            if setting(k).get("demos") and not setting(k).get("adapter") and k[0] != "oracle"]
+
+
 def table3(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
     """Runs with retrieved demos and no adapter (the paper's Table-3 setting) beside GPT-3.5/GPT-4."""
-    header = ["method", "configuration", "SR / Exe all sets (ours)", "SR / Exe LongTasks (ours)"] \
+    header = HEAD + ["SR / Exe all sets (ours)", "SR / Exe LongTasks (ours)"] \
         + [f"{c} (paper)" for c in paper["table3"]["columns"]]
     rows = []
-    for key in ordered_keys(cells):
-        settings = next(iter(cells[key].values()))["manifest"]["settings"]
-        if not settings.get("demos") or settings.get("adapter") or key[0] == "oracle":
-            continue
+    for key in table3_keys(cells):
         paper_row = paper["table3"]["rows"].get(key[0])
-        rows.append([key[0], key[1], sr_exe(pooled(cells, key)) + coverage_note(cells, key),
+        rows.append(row_head(key) + [sr_exe(pooled(cells, key)) + coverage_note(cells, key),
                      sr_exe(cells[key].get("longtasks", {}).get("records", []))]
                     + ([f"{fmt(s)} / {fmt(e)}" for s, e in paper_row] if paper_row
                        else ["-"] * len(paper["table3"]["columns"])))
@@ -178,8 +211,8 @@ def table3(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def per_dataset_table(cells: dict) -> tuple[list[str], list[list[str]]]:
-    header = ["method", "configuration"] + [f"{DATASET_NAMES[d]} SR / Exe" for d in DATASETS]
-    rows = [[k[0], k[1]] + [sr_exe(cells[k].get(d, {}).get("records", [])) for d in DATASETS]
+    header = HEAD + [f"{DATASET_NAMES[d]} SR / Exe" for d in DATASETS]
+    rows = [row_head(k) + [sr_exe(cells[k].get(d, {}).get("records", [])) for d in DATASETS]
             for k in ordered_keys(cells)]
     return header, rows
 
@@ -191,12 +224,12 @@ def error_types(cells: dict) -> list[str]:
 def error_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     """Share of tasks (percent, pooled) that ended on each error type; executable = no error."""
     types = error_types(cells)
-    header = (["method", "configuration", "tasks", "executable %", "empty plan %", "runaway %", "loop-stopped %",
+    header = (HEAD + ["tasks", "executable %", "empty plan %", "runaway %", "loop-stopped %",
                "name mismatch (tasks)"] + [f"{t} %" for t in types])
     rows = []
     for key in ordered_keys(cells):
         m = metrics(pooled(cells, key))
-        rows.append([key[0], key[1], str(m["n"]), fmt(m["exe"]),
+        rows.append(row_head(key) + [str(m["n"]), fmt(m["exe"]),
                      fmt(percent(m["empty_plans"], m["n"])), fmt(percent(m["runaway"], m["n"])),
                      fmt(percent(m["loops"], m["n"])), str(m["name_mismatches"])]
                     + [fmt(percent(m["errors"].get(t, 0), m["n"])) for t in types])
@@ -204,12 +237,12 @@ def error_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def cost_table(cells: dict) -> tuple[list[str], list[list[str]]]:
-    header = ["method", "configuration", "tasks", "SR %", "GCR % (micro)", "GCR % (task mean)",
+    header = HEAD + ["tasks", "SR %", "GCR % (micro)", "GCR % (task mean)",
               "LLM calls", "tokens in", "tokens out", "seconds", "model seconds", "kit seconds"]
     rows = []
     for key in ordered_keys(cells):
         m = metrics(pooled(cells, key))
-        rows.append([key[0], key[1], str(m["n"]), fmt(m["sr"]), fmt(m["gcr"]), fmt(m["gcr_mean"]),
+        rows.append(row_head(key) + [str(m["n"]), fmt(m["sr"]), fmt(m["gcr"]), fmt(m["gcr_mean"]),
                      fmt(m["calls"]), fmt(m["tokens_in"], 0), fmt(m["tokens_out"], 0),
                      fmt(m["seconds"], 3), fmt(m["llm_seconds"], 3), fmt(m["kit_seconds"], 3)])
     return header, rows
@@ -218,11 +251,11 @@ def cost_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     bins = [b["bin"] for b in sr_by_min_steps([{"min_steps": lo, "success": False}
                                               for lo in MIN_STEP_BINS])]
-    header = ["method", "configuration"] + [f"SR % steps {b}" for b in bins]
+    header = HEAD + [f"SR % steps {b}" for b in bins]
     rows = []
     for key in ordered_keys(cells):
         found = {b["bin"]: b for b in sr_by_min_steps(pooled(cells, key))}
-        rows.append([key[0], key[1]] + [f"{fmt(found[b]['sr'])} (n={found[b]['n']})" if b in found else "-"
+        rows.append(row_head(key) + [f"{fmt(found[b]['sr'])} (n={found[b]['n']})" if b in found else "-"
                                         for b in bins])
     return header, rows
 
@@ -284,13 +317,18 @@ def variant(config: str) -> tuple[str, list[str]]:
 
 
 def short_labels(keys) -> dict:
-    """{key: its variant}; where rows of one method would read alike (two models, two adapters), each
-    adds in brackets the left-out parts that not all of them share."""
+    """{key: its variant}; where the rows are of several models, each model's rows add in brackets
+    its family and size ("MLDT N=3 (Gemma 3 270M)"), and where rows of one method and model would
+    read alike (two adapters), each adds the left-out parts that not all of them share."""
     seen = {k: variant(k[1]) for k in keys}
+    several = len({model_of(k) for k in keys} - {NO_MODEL}) > 1
     labels = {}
     for key in keys:
-        twins = [seen[k][1] for k in keys if k[0] == key[0] and seen[k][0] == seen[key][0]]
-        extra = [p for p in seen[key][1] if not all(p in t for t in twins)]
+        twins = [seen[k][1] for k in keys
+                 if k[0] == key[0] and seen[k][0] == seen[key][0] and model_of(k) == model_of(key)]
+        extra = [p for p in seen[key][1][1:] if not all(p in t for t in twins)]
+        if several and model_of(key) != NO_MODEL:
+            extra.insert(0, model_label(model_of(key)))
         labels[key] = seen[key][0] + (f" ({', '.join(extra)})" if extra else "")
     return labels
 
@@ -336,8 +374,9 @@ def kit_series(cells: dict, keys, values) -> list[dict]:
 
 
 def kit_note(cells: dict) -> str:
-    models = sorted({variant(k[1])[1][0] for k in cells} - {"no model"})
-    return (f"kit rows: {', '.join(models) or 'no model'}; -ft: with the method's fine-tuned adapter; "
+    models = sorted({model_of(k) for k in cells} - {NO_MODEL}, key=lambda m: ordered_model(m))
+    named = [f"{model_label(m)} ({m})" if model_label(m) != m else m for m in models]
+    return (f"kit rows: {', '.join(named) or NO_MODEL}; -ft: with the method's fine-tuned adapter; "
             "N=k: with k retrieved demos. Full configurations in the tables.")
 
 
@@ -574,8 +613,7 @@ def figure_pooled(cells: dict, paper: dict, table: str) -> str:
     """Pooled SR per method, coloured by method: the kit's rows of that table (kit-ft full, kit N=3
     lighter) beside the paper's Table 2 or Table 3 columns (hatched), each bar named under the axis."""
     methods = [m for m in METHOD_ORDER if m in paper[table]["rows"]]      # the methods the paper's table has
-    rows = {(r[0], r[1]) for r in (table2 if table == "table2" else table3)(cells, paper)[1]}
-    keys = [k for k in ordered_keys(cells) if k[0] in methods and k in rows]
+    keys = [k for k in (ordered_keys(cells) if table == "table2" else table3_keys(cells)) if k[0] in methods]
     labels, colors, shade = short_labels(ordered_keys(cells)), method_colors(cells), shades(cells)
     names = list(dict.fromkeys(labels[k] for k in keys))
     series = []
@@ -600,7 +638,7 @@ def figure_pooled(cells: dict, paper: dict, table: str) -> str:
 # ----------------------------------------------------------------------------- the whole report
 
 def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
-    header = ["method", "configuration", "dataset", "tasks", "run directory", "model sha256",
+    header = HEAD + ["dataset", "tasks", "run directory", "model sha256",
               "adapter sha256", "rules", "stops when decided", "kit", "commit", "created"]
     rows = []
     for key in ordered_keys(cells):
@@ -613,7 +651,7 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
                 where = str(cell["dir"].resolve().relative_to(ROOT))
             except ValueError:                      # outside the kit: no machine paths in the report
                 where = f"{cell['dir'].parent.name}/{cell['dir'].name}"
-            rows.append([key[0], key[1], dataset, str(len(cell["records"])), where,
+            rows.append(row_head(key) + [dataset, str(len(cell["records"])), where,
                          str(backend.get("model_sha256") or "-")[:12],
                          str(backend.get("adapter_sha256") or "-")[:12],
                          man["settings"].get("rules", "mldt"),

@@ -198,7 +198,7 @@ def test_legends_name_each_row_shortly_and_distinctly(shipped_like):
     for name in FIGURES:                                # the model the short labels leave out
         assert MODEL[:-5] in texts_of(svg_of(out, name), "note")[0], name
     table2 = (out / "table2.md").read_text()            # the tables keep the full configuration
-    assert f"| mldt | {MODEL[:-5]}, +smollm2-135m-mldt, N=0 |" in table2
+    assert f"| mldt | SmolLM2 135M | {MODEL[:-5]}, +smollm2-135m-mldt, N=0 |" in table2
 
 
 def test_one_colour_per_method_and_a_shade_per_row(shipped_like):
@@ -248,8 +248,48 @@ def test_rows_that_would_read_alike_add_what_tells_them_apart():
             ("mldt", f"{m}, +smollm2-135m-mldt, N=0, adapter bbbbbbbb"),
             ("embodied", f"{m}, +smollm2-135m-embodied, N=3, grammar"), ("oracle", "no model")]
     names = [report.series_name(k, report.short_labels(keys)) for k in keys]
-    assert names == [f"MLDT N=3 ({m})", f"MLDT N=3 ({q})", "ReAct N=3", "MLDT-ft (adapter aaaaaaaa)",
-                     "MLDT-ft (adapter bbbbbbbb)", "Embodied-ft N=3 grammar", "Oracle"]
+    s = "SmolLM2 135M"                  # the registry's name of m; q is a file the registry does not know
+    assert names == [f"MLDT N=3 ({s})", f"MLDT N=3 ({q})", f"ReAct N=3 ({s})", f"MLDT-ft ({s}, adapter aaaaaaaa)",
+                     f"MLDT-ft ({s}, adapter bbbbbbbb)", f"Embodied-ft N=3 grammar ({s})", "Oracle"]
+    alone = [k for k in keys if q not in k[1]]                  # one model: its name goes without saying
+    names = [report.series_name(k, report.short_labels(alone)) for k in alone]
+    assert names == ["MLDT N=3", "ReAct N=3", "MLDT-ft (adapter aaaaaaaa)", "MLDT-ft (adapter bbbbbbbb)",
+                     "Embodied-ft N=3 grammar", "Oracle"]
+
+
+def test_two_models_stand_side_by_side_named_by_family_and_size(tmp_path):
+    """Rows of the default model and of Gemma 3 270M (issue 33): every table has a model column, each
+    method's rows of the two models are adjacent (the smaller model first, whatever the run order),
+    and every figure's legend names each row's model."""
+    tasks = [tiny_task(i, "indistribution") for i in range(3)]
+    dirs = []
+    for model, method, demos in (("gemma-3-270m-q4_k_m", "mldt", 3), ("gemma-3-270m-q4_k_m", "embodied", 3),
+                                 (MODEL[:-5], "mldt", 3), (MODEL[:-5], "embodied", 3), (None, "oracle", 0)):
+        backend = None
+        if model:
+            backend = reference_backend(tasks, method, broken={"t001"} if model == MODEL[:-5] else set())
+            backend._identity = {"kind": "scripted", "model": f"models/{model}.gguf"}
+        dirs.append(tmp_path / f"{method}-{model}")
+        evaluate.run(tasks, mldt.make_planner(method), backend, dirs[-1],
+                     SETTINGS | {"method": method, "demos": demos}, progress=False)
+    out = tmp_path / "report"
+    report.build_report(dirs, out, tasks_by_dataset={"indistribution": tasks})
+    for name in ("table2", "table3", "per_dataset", "errors", "costs", "steps"):
+        rows = list(csv.DictReader(io.StringIO((out / f"{name}.csv").read_text())))
+        assert [(r["method"], r["model"]) for r in rows if r["method"] != "oracle"] == [
+            ("embodied", "SmolLM2 135M"), ("embodied", "Gemma 3 270M"),
+            ("mldt", "SmolLM2 135M"), ("mldt", "Gemma 3 270M")], name
+    table3 = {(r["method"], r["model"]): r for r in csv.DictReader(io.StringIO((out / "table3.csv").read_text()))}
+    assert table3[("mldt", "Gemma 3 270M")]["SR / Exe all sets (ours)"].startswith("100.00")
+    assert table3[("mldt", "SmolLM2 135M")]["SR / Exe all sets (ours)"].startswith("66.67")
+    legends = ["Oracle", "Embodied N=3 (SmolLM2 135M)", "Embodied N=3 (Gemma 3 270M)",
+               "MLDT N=3 (SmolLM2 135M)", "MLDT N=3 (Gemma 3 270M)"]
+    assert texts_of(svg_of(out, "fig6"), "legend") == legends
+    assert texts_of(svg_of(out, "fig7"), "legend") == legends
+    assert texts_of(svg_of(out, "fig8"), "legend") == legends[3:]
+    assert texts_of(svg_of(out, "fig_table3"), "bar-label")[:2] == ["kit N=3 (SmolLM2 135M)", "kit N=3 (Gemma 3 270M)"]
+    note = texts_of(svg_of(out, "fig6"), "note")[0]
+    assert "SmolLM2 135M (SmolLM2-135M-Instruct.Q4_1), Gemma 3 270M (gemma-3-270m-q4_k_m)" in note
 
 
 # ----------------------------------------------------------------------------- headless browser
