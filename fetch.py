@@ -89,6 +89,12 @@ MODELS = {
 DEFAULT_MODEL = "smollm2-135m"
 
 
+def fetch_command(alias: str) -> str:
+    """The command that fetches a registry model, for messages about a missing file."""
+    make = "make model" if alias == DEFAULT_MODEL else f"make model MODEL={alias}"
+    return f"`{make}` (or `python fetch.py {alias}`)"
+
+
 class FetchError(RuntimeError):
     """A model could not be fetched or verified; the message says what to do."""
 

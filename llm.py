@@ -266,7 +266,7 @@ def _resolve_model(model: str | os.PathLike, expected_sha256: str | None) -> tup
     name = str(model)
     if name in fetch.MODELS:
         entry = fetch.MODELS[name]
-        return entry.path, expected_sha256 or entry.sha256, f" Run `make model` (or `python fetch.py {name}`)."
+        return entry.path, expected_sha256 or entry.sha256, f" Run {fetch.fetch_command(name)}."
     return Path(name).expanduser(), expected_sha256, " Pass an existing .gguf path or one of: " + \
         ", ".join(sorted(fetch.MODELS)) + "."
 

@@ -552,3 +552,12 @@ def test_until_is_part_of_the_key_and_replays_from_a_transcript(tmp_path):
     with pytest.raises(llm.TranscriptMissing):
         replay.complete("p", 8)                          # the full answer was never recorded
     assert llm.cut_when_decided("a\nb", until) is None   # a last line without newline is never judged
+
+
+def test_a_missing_registry_model_names_the_command_that_fetches_it(tmp_path, monkeypatch):
+    import fetch
+    monkeypatch.setattr(fetch, "MODELS_DIR", tmp_path)
+    with pytest.raises(llm.ModelError, match=r"Run `make model MODEL=gemma3-270m` \(or `python fetch.py gemma3-270m`\)"):
+        llm.LlamaBackend("gemma3-270m")
+    with pytest.raises(llm.ModelError, match=r"Run `make model` \(or `python fetch.py smollm2-135m`\)"):
+        llm.LlamaBackend("smollm2-135m")
