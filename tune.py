@@ -196,6 +196,7 @@ def load_base(base: str = DEFAULT_BASE, cache: bool = True):
     from transformers.utils import logging as hf_logging
 
     path = base_model_path(base)
+    base_shape(path)                                   # refuse an unknown architecture before loading
     hf_logging.set_verbosity_error()
     hf_logging.disable_progress_bar()
     cached = BASE_CACHE / f"{_base_sha256(base, path)[:16]}-transformers-{transformers.__version__}"
@@ -210,11 +211,41 @@ def load_base(base: str = DEFAULT_BASE, cache: bool = True):
             del model.config.quantization_config
         if cache:
             _save_base(model, tokenizer, cached)
-    if model.config.model_type != "llama":
-        raise TuneError(f"{path.name} is a {model.config.model_type!r} model; the exporter "
-                        "supports the llama architecture (SmolLM2) only")
     model.config.use_cache = False
     return model, tokenizer
+
+
+def base_shape(path: Path) -> lora_gguf.BaseShape:
+    """The exporter's view of the base GGUF (architecture, layers, heads); TuneError for an
+    architecture it does not know (lora_gguf.ARCHITECTURES)."""
+    try:
+        return lora_gguf.BaseShape.from_gguf(path)
+    except lora_gguf.ExportError as err:
+        raise TuneError(f"{path.name}: {err}; the kit trains {', '.join(fetch.MODELS)}") from None
+
+
+def model_entry(base: str) -> "fetch.ModelFile | None":
+    """The registry entry of `base`, an alias or the path of a registered model file."""
+    if base in fetch.MODELS:
+        return fetch.MODELS[base]
+    return next((m for m in fetch.MODELS.values() if m.filename == Path(base).name), None)
+
+
+def licence_metadata(base: str) -> dict[str, str]:
+    """GGUF metadata an adapter of `base` must carry: for a model under terms of its own (Gemma's),
+    `general.license` as the base GGUF has it and the notice those terms require
+    (fetch.ModelFile.notice); nothing for the others, so their adapters stay as they were."""
+    entry = model_entry(base)
+    if entry is None or not entry.notice:
+        return {}
+    licence = lora_gguf.read_scalars(base_model_path(base)).get("general.license", entry.licence)
+    return {"general.license": str(licence), "mldt.notice": entry.notice}
+
+
+def notice_fields(base: str) -> dict[str, str]:
+    """Manifest fields of an adapter of a model under terms of its own: the licence and its notice."""
+    entry = model_entry(base)
+    return {"licence": entry.licence, "notice": entry.notice} if entry and entry.notice else {}
 
 
 def _base_sha256(base: str, path: Path) -> str:
@@ -241,7 +272,7 @@ def _save_base(model, tokenizer, folder: Path) -> None:
 def eos_ids(tokenizer) -> list[int]:
     """Token ids that end an answer: the tokenizer's EOS (what training appends) first."""
     ids = [tokenizer.eos_token_id]
-    for token in ("<|endoftext|>", "<|im_end|>"):
+    for token in ("<|endoftext|>", "<|im_end|>", "<end_of_turn>"):
         token_id = tokenizer.convert_tokens_to_ids(token)
         if isinstance(token_id, int) and tokenizer.convert_ids_to_tokens(token_id) == token:
             ids.append(token_id)   # llama.cpp ends generation at these too
@@ -520,13 +551,17 @@ def _encoded_digest(encoded: list) -> str:
 # ----------------------------------------------------------------------------- export & verify
 
 def export_adapter(peft_model, path: Path, config: TrainConfig,
-                   metadata: dict[str, str] | None = None) -> Path:
-    """The trained LoRA of `peft_model` as a llama.cpp GGUF adapter (f16), through lora_gguf."""
+                   metadata: dict[str, str] | None = None, base: str = DEFAULT_BASE) -> Path:
+    """The trained LoRA of `peft_model` as a llama.cpp GGUF adapter (f16), through lora_gguf, for
+    the architecture and shape of the base GGUF, with the licence metadata it must carry."""
 
     state = {name: tensor.numpy() for name, tensor in lora_state(peft_model).items()}
-    shape = lora_gguf.LlamaShape.from_config(peft_model.get_base_model().config)
-    return lora_gguf.write_adapter(path, state, alpha=config.alpha, shape=shape,
-                                   name=Path(path).stem, metadata=metadata)
+    shape = base_shape(base_model_path(base))
+    config_shape = lora_gguf.BaseShape.from_config(peft_model.get_base_model().config)
+    if config_shape != shape:
+        raise TuneError(f"the torch model ({config_shape}) is not the base {base} ({shape})")
+    return lora_gguf.write_adapter(path, state, alpha=config.alpha, shape=shape, name=Path(path).stem,
+                                   metadata={**licence_metadata(base), **(metadata or {})})
 
 
 def torch_greedy(peft_model, tokenizer, prompt: str, max_tokens: int) -> str:
@@ -585,6 +620,18 @@ def verify_adapter(peft_model, tokenizer, adapter_path: Path, examples: Sequence
 
 # ----------------------------------------------------------------------------- the whole job
 
+def adapter_stem(base: str, method: str) -> str:
+    """`<model>-<method>`: the name of the adapter and its manifest (`gemma3-270m-mldt`)."""
+    return f"{base if base in fetch.MODELS else Path(base).stem}-{method}"
+
+
+def work_name(base: str, method: str) -> str:
+    """The work folder of a run under the work root: the method's name for the default model (as
+    before there was a second model), `<model>-<method>` for the others, so that two models' runs
+    never share checkpoints."""
+    return method if base == DEFAULT_BASE else adapter_stem(base, method)
+
+
 def versions() -> dict[str, str]:
     from importlib import metadata
 
@@ -610,7 +657,7 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
     run before its end (run it again to go on)."""
 
     corpus_dir = Path(corpus_dir or CORPUS_DIR / method)
-    work_dir = Path(work_dir or WORK_DIR / method)
+    work_dir = Path(work_dir or WORK_DIR / work_name(base, method))
     out_dir = Path(out_dir or ADAPTERS_DIR)
     checksum = corpus_checksum(corpus_dir)
     groups = json.loads((corpus_dir / "manifest.json").read_text(encoding="utf-8"))["task_examples"]
@@ -627,10 +674,10 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
     if result.steps < result.total_steps:
         log(f"stopped at step {result.steps} of {result.total_steps}; run again to resume")
         return None
-    stem = f"{base if base in fetch.MODELS else Path(base).stem}-{method}"
+    stem = adapter_stem(base, method)
     adapter_path = out_dir / f"{stem}.gguf"
     export_adapter(peft_model, adapter_path, config,
-                   metadata={"mldt.method": method, "mldt.corpus_sha256": checksum})
+                   metadata={"mldt.method": method, "mldt.corpus_sha256": checksum}, base=base)
     sample = dev_examples[:verify_examples] if verify_examples else []
     verification = verify_adapter(peft_model, tokenizer, adapter_path, sample, base,
                                   max_tokens=verify_tokens) if sample else None
@@ -643,6 +690,7 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
         "adapter_bytes": adapter_path.stat().st_size,
         "base_model": base_path.name,
         "base_model_sha256": sha256_file(base_path),
+        **notice_fields(base),
         "corpus": str(corpus_dir.relative_to(ROOT)) if corpus_dir.is_relative_to(ROOT) else corpus_dir.name,
         "corpus_manifest_sha256": checksum,
         "hyperparameters": dataclasses.asdict(config),
@@ -684,7 +732,7 @@ def cmd_tune(args) -> int:
                 config = dataclasses.replace(config, pass_tokens=None)
             manifest = tune_method(
                 method, config, corpus_dir=Path(args.corpus) / method if args.corpus else None,
-                work_dir=Path(args.work) / method if args.work else None,
+                work_dir=Path(args.work) / work_name(args.base, method) if args.work else None,
                 out_dir=Path(args.out) if args.out else None, base=args.base, fresh=args.fresh,
                 max_steps=args.max_steps, threads=args.threads, verify_examples=args.verify)
             if manifest:
@@ -705,11 +753,13 @@ HELP = {"pass_tokens": "cap on rows x padded tokens per forward pass (0: none); 
 
 def register(subparsers) -> None:
     tune = subparsers.add_parser(
-        "tune", help="LoRA-tune the default model on a method's corpus and export a GGUF adapter",
+        "tune", help="LoRA-tune a model on a method's corpus and export a GGUF adapter",
         description="Needs the [train] extra. Resumes from the last checkpoint in the work folder.")
     defaults = TrainConfig()
     tune.add_argument("--method", required=True, choices=list(CORPUS_METHODS) + ["all"])
-    tune.add_argument("--base", default=DEFAULT_BASE, help="model alias or .gguf path")
+    tune.add_argument("--model", "--base", dest="base", metavar="MODEL", default=DEFAULT_BASE,
+                      help=f"base model: an alias ({', '.join(fetch.MODELS)}) or a .gguf path "
+                           f"(default {DEFAULT_BASE}); adapters are named <model>-<method>.gguf")
     tune.add_argument("--corpus", default=None, help="corpus root (default data/corpus)")
     tune.add_argument("--work", default=None, help="checkpoints and loss curves (default results/tune)")
     tune.add_argument("--out", default=None, help="adapter folder (default adapters)")
