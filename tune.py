@@ -3,8 +3,9 @@
 The corpora it trains on come from corpus.py (`mldt corpus`).
 
 Training (`mldt tune`, the `[train]` extra: torch, transformers, peft, gguf, safetensors). LoRA on
-the attention and MLP projections of the default model, which transformers loads by dequantizing
-the shipped GGUF (no embedding or output layers, so llama.cpp can load the adapter). The text is the
+the attention and MLP projections of a registered model (`--model`: SmolLM2-135M by default, or
+Gemma 3 270M), which transformers loads by dequantizing its GGUF (no embedding or output layers, so
+llama.cpp can load the adapter). The text is the
 raw instruction (no chat template, as the paper), the target its answer plus EOS, and the loss is on
 the target only. bfloat16 autocast where the CPU has bf16 units, else float32; a fixed seed; a
 checkpoint every N steps, and a run started again resumes from the last one and gives the same
@@ -17,7 +18,8 @@ on the quantized base are compared on dev examples, and the number that differ i
 quantized base computes differently from the dequantized torch copy, so a few may).
 
 Shipped adapters: `adapters/<model>-<method>.gguf` with `<model>-<method>.json` (corpus checksum,
-hyperparameters, losses, time, verification).
+hyperparameters, losses, time, verification; for Gemma also the licence and the notice its terms
+require, which the GGUF carries too).
 """
 from __future__ import annotations
 
