@@ -64,6 +64,7 @@ class ExportError(ValueError):
 
 
 # general.architecture -> whether its converter permuted the q/k rows for llama.cpp's rotary layout
+# (convert_hf_to_gguf.py: LlamaModel.modify_tensors permutes them, Gemma3Model.modify_tensors does not)
 ARCHITECTURES = {"llama": True, "gemma3": False}
 # Hugging Face config.model_type -> general.architecture
 MODEL_TYPES = {"llama": "llama", "gemma3_text": "gemma3"}
@@ -100,9 +101,11 @@ class BaseShape:
         arch = metadata.get("general.architecture")
         if not arch:
             raise ExportError(f"{Path(path).name} has no general.architecture: not a GGUF model file")
-        n_head = metadata.get(f"{arch}.attention.head_count")
-        return cls(metadata.get(f"{arch}.block_count"), n_head,
-                   metadata.get(f"{arch}.attention.head_count_kv") or n_head, arch)
+        n_layer, n_head = (metadata.get(f"{arch}.{key}") for key in ("block_count", "attention.head_count"))
+        shape = cls(n_layer, n_head, metadata.get(f"{arch}.attention.head_count_kv") or n_head, arch)
+        if not isinstance(n_layer, int) or not isinstance(n_head, int):
+            raise ExportError(f"{Path(path).name} lacks {arch}.block_count or {arch}.attention.head_count")
+        return shape
 
 
 LlamaShape = BaseShape    # the name before Gemma 3

@@ -58,6 +58,9 @@ def test_an_architecture_the_exporter_does_not_know_is_refused_by_name(tmp_path)
         lora_gguf.BaseShape.from_gguf(base)
     with pytest.raises(tune.TuneError, match="qwen2.*the kit trains smollm2-135m, gemma3-270m"):
         tune.base_shape(base)
+    headless = write_gguf(tmp_path / "headless.gguf", {"general.architecture": "gemma3"}, {})
+    with pytest.raises(lora_gguf.ExportError, match="lacks gemma3.block_count"):
+        lora_gguf.BaseShape.from_gguf(headless)
     not_gguf = tmp_path / "x.gguf"
     not_gguf.write_bytes(b"GGML" + bytes(20))
     with pytest.raises(lora_gguf.ExportError, match="not a GGUF"):
