@@ -176,7 +176,7 @@ def base_model_path(base: str = DEFAULT_BASE) -> Path:
     if base in fetch.MODELS:
         path = fetch.MODELS[base].path
         if not path.exists():
-            raise TuneError(f"{path} is missing; run `make model` (or `python fetch.py {base}`)")
+            raise TuneError(f"{path} is missing; run {fetch.fetch_command(base)}")
         return path
     path = Path(base)
     if path.suffix != ".gguf" or not path.exists():
