@@ -48,6 +48,10 @@ class ModelFile(WheelFile):
     licence: str
     label: str = ""                  # how tables and figures name it: family and size at a glance
     params_m: int = 0                # parameters in millions, which orders a report's rows
+    # Whether llama.cpp may repack the weights for its CPU kernels (`use_extra_bufts`). Off where the
+    # repacked kernels make a greedy answer depend on how the prompt was split into batches, i.e. on
+    # what the KV cache held before (docs/backends.md, "Repacked weights").
+    repack: bool = True
     terms: WheelFile | None = None   # the licence text the model must travel with, kept beside it
     notice: str | None = None        # the notice its terms require on anything distributed with or from it
 
@@ -76,6 +80,7 @@ MODELS = {
         licence="Gemma Terms of Use",
         label="Gemma 3 270M",
         params_m=270,
+        repack=False,
         terms=WheelFile(
             filename="GEMMA_TERMS.html",
             size=168_357,

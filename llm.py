@@ -27,6 +27,7 @@ import json
 import os
 import sys
 import tempfile
+import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -252,6 +253,33 @@ def _captured_stderr():
             said.append(sink.read().decode("utf-8", "replace"))
 
 
+_PARAMS_LOCK = threading.Lock()
+
+
+@contextlib.contextmanager
+def _model_params(repack: bool):
+    """Load a model with llama.cpp's weight repacking on or off. llama-cpp-python 0.3.36's `Llama`
+    takes no argument for `use_extra_bufts`: it fills its model parameters from
+    `llama_model_default_params()`, so that function is wrapped while the model loads."""
+    if repack:
+        yield
+        return
+    import llama_cpp.llama as module
+
+    with _PARAMS_LOCK:
+        default = module.llama_cpp.llama_model_default_params
+
+        def without_repack():
+            params = default()
+            params.use_extra_bufts = False
+            return params
+        module.llama_cpp.llama_model_default_params = without_repack
+        try:
+            yield
+        finally:
+            module.llama_cpp.llama_model_default_params = default
+
+
 def _check_gguf(path: Path, what: str, hint: str) -> None:
     if not path.is_file():
         raise ModelError(f"{what} {path} not found.{hint}")
@@ -277,7 +305,8 @@ class LlamaBackend(Backend):
     `model` is an alias from fetch.MODELS (its sha256 is checked) or a path. `threads` is used for
     decoding and `threads_batch` for prompt processing (default: `default_threads()`, and
     threads_batch follows threads). Thread counts and n_batch do not change greedy outputs, so they
-    are not part of the identity; nor does `prefix_cache` (MB of saved KV states restored by prefix,
+    are not part of the identity. A registry model whose entry turns weight repacking off (Gemma 3,
+    `fetch.ModelFile.repack`) is loaded without it and says so in its identity (`repack: false`); nor does `prefix_cache` (MB of saved KV states restored by prefix,
     llm_prefix.py; 0 turns it off), measured byte-identical.
     """
 
@@ -319,6 +348,9 @@ class LlamaBackend(Backend):
             "adapter_scale": float(adapter_scale) if adapter_path else None,
             "n_ctx": self.n_ctx, **self.sampling, "penalty_last_n": self.penalty_last_n, "seed": self.seed,
         }
+        self.repack = next((m.repack for m in fetch.MODELS.values() if m.sha256 == sha), True)
+        if not self.repack:                # absent when on: llama.cpp's default, every shipped SmolLM2 run
+            self._identity["repack"] = False
         self.loop_stop = bool(loop_stop)
         if self.loop_stop:                 # absent when off: the identities recorded before it existed
             self._identity["loop_stop"] = runaway.RULE
@@ -331,16 +363,17 @@ class LlamaBackend(Backend):
 
     def _load(self, path: Path, adapter: Path | None, scale: float, n_batch: int):
         load_key = (str(path.resolve()), str(adapter.resolve()) if adapter else None, scale, self.n_ctx,
-                    self.threads, self.threads_batch, n_batch)
+                    self.threads, self.threads_batch, n_batch, self.repack)
         if load_key in _LLAMAS:
             return _LLAMAS[load_key]
         _silence_llama_logging()
         from llama_cpp import Llama
         _LOG.clear()
         try:
-            llama = Llama(model_path=str(path), lora_path=str(adapter) if adapter else None, lora_scale=scale,
-                          n_ctx=self.n_ctx, n_batch=min(n_batch, self.n_ctx), n_threads=self.threads,
-                          n_threads_batch=self.threads_batch, seed=self.seed, verbose=False)
+            with _model_params(repack=self.repack):
+                llama = Llama(model_path=str(path), lora_path=str(adapter) if adapter else None, lora_scale=scale,
+                              n_ctx=self.n_ctx, n_batch=min(n_batch, self.n_ctx), n_threads=self.threads,
+                              n_threads_batch=self.threads_batch, seed=self.seed, verbose=False)
         except (ValueError, RuntimeError) as err:
             if adapter and "LoRA" in str(err):
                 raise ModelError(f"adapter {adapter} does not fit model {path.name} (another base model, "

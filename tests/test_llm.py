@@ -561,3 +561,40 @@ def test_a_missing_registry_model_names_the_command_that_fetches_it(tmp_path, mo
         llm.LlamaBackend("gemma3-270m")
     with pytest.raises(llm.ModelError, match=r"Run `make model` \(or `python fetch.py smollm2-135m`\)"):
         llm.LlamaBackend("smollm2-135m")
+
+
+def test_loading_without_repack_turns_it_off_for_that_load_only():
+    import llama_cpp.llama as module
+    defaults = module.llama_cpp.llama_model_default_params
+    with llm._model_params(repack=False):
+        assert module.llama_cpp.llama_model_default_params().use_extra_bufts is False
+    assert module.llama_cpp.llama_model_default_params is defaults
+    assert defaults().use_extra_bufts is True                    # llama.cpp's default, kept for SmolLM2
+    with pytest.raises(RuntimeError), llm._model_params(repack=False):
+        raise RuntimeError("a failed load")
+    assert module.llama_cpp.llama_model_default_params is defaults
+    assert [m.alias for m in fetch.MODELS.values() if not m.repack] == ["gemma3-270m"]
+
+
+GEMMA = fetch.MODELS["gemma3-270m"]
+
+
+@pytest.mark.skipif(fetch.verify(GEMMA) is not None, reason="Gemma 3 270M absent: `make model MODEL=gemma3-270m`")
+def test_gemma_answers_do_not_depend_on_what_the_kv_cache_held_before():
+    """With repacked Q4_K weights, llama.cpp's answer to a prompt depended on the prompt before it
+    (the shared prefix kept in the cache, the rest prefilled in other batches): 2 of these 12
+    fine-tuned MLDT prompts came out otherwise than from an empty cache. Loaded without repacking,
+    none does, so Gemma's transcripts replay and spot-check like SmolLM2's."""
+    import llama_cpp
+    store = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
+    lines = (json.loads(line) for line in gzip.open(store, "rt", encoding="utf-8"))
+    records = [r for r in lines if r.get("type") == "completion"][:12]
+    backend = llm.LlamaBackend("gemma3-270m", threads=1, n_ctx=2048, prefix_cache=0)
+    in_turn = [backend.complete(r["prompt"], 24).text for r in records]
+    empty = []
+    for r in records:
+        backend.llama.reset()
+        llama_cpp.llama_memory_clear(llama_cpp.llama_get_memory(backend.llama.ctx), True)
+        empty.append(backend.complete(r["prompt"], 24).text)
+    assert in_turn == empty
+    assert backend.identity()["repack"] is False

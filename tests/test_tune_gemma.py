@@ -95,12 +95,12 @@ def test_transformers_reads_gemma_as_llama_cpp_does(gemma):
     for prompt in PROMPTS:
         ids = tokenizer(prompt, add_special_tokens=True)["input_ids"]
         assert ids == plain.tokenize(prompt) and ids[0] == tokenizer.bos_token_id == 2
-    # Gemma stores its norm weights as 1 + w; a loader that did not undo it would answer otherwise.
-    # A cold prefill: on this Q4_K_M base llama.cpp's greedy answer can change with how much of the
-    # prompt it reuses from the previous call (5 of 16 MLDT dev prompts in a row), SmolLM2's does not.
-    plain.llama.reset()
-    answer = plain.complete(PROMPTS[0], max_tokens=20).text
-    assert tune.torch_greedy(model, tokenizer, PROMPTS[0], 20) == answer == '    print("Task 1")\n    print("Task 2")\n    print("Task'
+    # Gemma stores its norm weights as 1 + w; a loader that did not undo it would compute otherwise.
+    # The float32 copy and the quantized base agree on the next-token logits (measured cosine 0.997
+    # and 0.998, the same top token); with every norm weight 1 too high, 0.17 and 0.26.
+    for prompt in PROMPTS:
+        ours, theirs = torch_logits(model, tokenizer, prompt), llama_logits(plain, prompt)
+        assert cosine(ours, theirs) > 0.99 and ours.argmax() == theirs.argmax(), prompt
     assert tune.eos_ids(tokenizer) == [1, 106]                       # <eos>, <end_of_turn>
 
 
