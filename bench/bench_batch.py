@@ -11,7 +11,10 @@ With --adapter, both ways use the row's own LoRA adapter (the shipped answers ar
 sequential ones too), and the adapter's calls are batched although BatchedLlamaBackend does not
 batch them: this counts what batching them would change (results/bench/batch_adapter.json).
 
-    .venv/bin/python bench/bench_batch.py [--prompts 300] [--slots 8] [--seed 0] [--adapter]
+With --model ALIAS (e.g. gemma3-270m) the same prompts go to another registry model, one at a time
+and batched, without an adapter (results/bench/batch_ALIAS.json).
+
+    .venv/bin/python bench/bench_batch.py [--prompts 300] [--slots 8] [--seed 0] [--adapter] [--model ALIAS]
 """
 from __future__ import annotations
 
@@ -86,17 +89,25 @@ def main(argv=None) -> int:
     parser.add_argument("--max-tokens", type=int, default=None,
                         help="cap every call at this many tokens (default: the call's own, 256)")
     parser.add_argument("--adapter", action="store_true", help="with the row's adapter, batched anyway")
-    parser.add_argument("--out", type=Path, default=None, help=f"default {OUT.name} (batch_adapter.json)")
+    parser.add_argument("--model", default=fetch.DEFAULT_MODEL, choices=sorted(fetch.MODELS),
+                        help="the registry model that answers (default: the default model)")
+    parser.add_argument("--out", type=Path, default=None,
+                        help=f"default {OUT.name} (batch_adapter.json, batch_ALIAS.json)")
     args = parser.parse_args(argv)
-    out = args.out or (OUT.with_name("batch_adapter.json") if args.adapter else OUT)
-    if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None or (args.adapter and not ADAPTER.is_file()):
-        print("error: the default model (or with --adapter the MLDT adapter) is missing: run `make model`",
-              file=sys.stderr)
+    other = args.model != fetch.DEFAULT_MODEL
+    if other and args.adapter:
+        print("error: --adapter is the default model's MLDT adapter; leave out --model", file=sys.stderr)
+        return 2
+    out = args.out or (OUT.with_name("batch_adapter.json") if args.adapter
+                       else OUT.with_name(f"batch_{args.model}.json") if other else OUT)
+    if fetch.verify(fetch.MODELS[args.model]) is not None or (args.adapter and not ADAPTER.is_file()):
+        print(f"error: the model {args.model} (or with --adapter the MLDT adapter) is missing: run "
+              f"{fetch.fetch_command(args.model)}", file=sys.stderr)
         return 2
     calls = sample_calls(args.prompts, args.seed)
     if args.max_tokens:
         calls = [{**call, "max_tokens": min(call["max_tokens"], args.max_tokens)} for call in calls]
-    batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=args.slots,
+    batched = llm_batch.BatchedLlamaBackend(args.model, slots=args.slots,
                                             **({"adapter": str(ADAPTER)} if args.adapter else {}))
     sequential = batched.sequential
     if args.adapter:          # batch the adapter's calls anyway, to count what that would change
@@ -108,7 +119,7 @@ def main(argv=None) -> int:
     tokens = sum(c.tokens_out for c in one)
     identical = sum(fields(a) == fields(b) for a, b in zip(one, many))
     results = {
-        "prompts": len(calls), "slots": args.slots, "seed": args.seed, "store": STORE.name,
+        "model": args.model, "prompts": len(calls), "slots": args.slots, "seed": args.seed, "store": STORE.name,
         "max_tokens": args.max_tokens or ACTION_CAP,
         "adapter": ADAPTER.name if args.adapter else None, "identical": identical,
         "identical_line": f"{identical} of {len(calls)} batched completions identical to sequential ones",
