@@ -17,7 +17,10 @@ llm_prefix.PrefixCache but on states of the prompt tokens alone (the live states
 generated ones), so an estimate; on the calls measured above it is set beside the measured count.
 Writes results/bench/prefix_reuse.json.
 
-    .venv/bin/python bench/prefix_reuse.py [--calls 8] [--max-tokens 64] [--mb 256]
+With --model ALIAS another registry model answers (e.g. gemma3-270m; the prompts are the same text),
+written to results/bench/prefix_reuse_ALIAS.json.
+
+    .venv/bin/python bench/prefix_reuse.py [--calls 8] [--max-tokens 64] [--mb 256] [--model ALIAS]
 """
 from __future__ import annotations
 
@@ -126,18 +129,20 @@ def main(argv=None) -> int:
     parser.add_argument("--calls", type=int, default=8, help="first calls of each measured run")
     parser.add_argument("--max-tokens", type=int, default=64, help="cap on every call's max_tokens")
     parser.add_argument("--mb", type=int, default=256, help="prefix_cache of the measured backend (MB)")
-    parser.add_argument("--out", type=Path, default=OUT)
+    parser.add_argument("--model", default=fetch.DEFAULT_MODEL, choices=sorted(fetch.MODELS))
+    parser.add_argument("--out", type=Path, default=None, help=f"default {OUT.name} (prefix_reuse_ALIAS.json)")
     args = parser.parse_args(argv)
+    out = args.out or (OUT if args.model == fetch.DEFAULT_MODEL else OUT.with_name(f"prefix_reuse_{args.model}.json"))
     if args.calls < 1 or args.max_tokens < 1 or args.mb < 1:
         print("error: --calls, --max-tokens and --mb must be >= 1", file=sys.stderr)
         return 2
-    if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None:
-        print("error: the default model is missing: run `make model`", file=sys.stderr)
+    if fetch.verify(fetch.MODELS[args.model]) is not None:
+        print(f"error: the model {args.model} is missing: run {fetch.fetch_command(args.model)}", file=sys.stderr)
         return 2
     runs = n3_runs()
     measured = {run: calls[:args.calls] for run, calls in runs.items() if run[0] in MEASURED}
-    off = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=0)
-    on = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=args.mb)
+    off = llm.LlamaBackend(args.model, threads=1, prefix_cache=0)
+    on = llm.LlamaBackend(args.model, threads=1, prefix_cache=args.mb)
     llama, evals = off.llama, []                      # one Llama: both backends use the same context
     plain_eval = llama.eval
     llama.eval = lambda tokens: (evals.append(len(tokens)), plain_eval(tokens))[1]
@@ -150,7 +155,7 @@ def main(argv=None) -> int:
     tokenize = off.tokenize
     measured_sim = simulated_rows(measured, tokenize, args.mb * 2**20, per_token)
     results = {
-        "calls": calls, "runs": [f"{name}/{dataset}" for name, dataset in measured], "max_tokens": args.max_tokens,
+        "model": args.model, "calls": calls, "runs": [f"{name}/{dataset}" for name, dataset in measured], "max_tokens": args.max_tokens,
         "prefix_cache_mb": args.mb, "threads": 1, "identical": identical,
         "identical_line": f"{identical} of {calls} completions with prefix_cache={args.mb} identical to prefix_cache=0",
         "prompt_tokens": sum(c.tokens_in for c in got["off"]["completions"]),
@@ -168,7 +173,7 @@ def main(argv=None) -> int:
     results["cpu_ratio_off_over_on"] = round(got["off"]["cpu_s"] / got["on"]["cpu_s"], 2)
     results["wall_ratio_off_over_on"] = round(got["off"]["wall_s"] / got["on"]["wall_s"], 2)
     results["rows_simulated"] = simulated_rows(runs, tokenize, args.mb * 2**20, per_token)
-    kit.write_atomic(args.out, json.dumps(results, indent=2, sort_keys=True) + "\n")
+    kit.write_atomic(out, json.dumps(results, indent=2, sort_keys=True) + "\n")
     print(json.dumps(results, indent=2, sort_keys=True))
     return 0
 
