@@ -10,7 +10,7 @@ import pytest
 
 import lora_gguf
 import tune
-from gguf_lora import write_gguf
+from gguf_lora import small_state, write_gguf
 
 gguf = pytest.importorskip("gguf")
 
@@ -18,22 +18,8 @@ ROOT = Path(__file__).resolve().parent.parent
 SMOLLM2 = lora_gguf.BaseShape(n_layer=30, n_head=9, n_head_kv=3, arch="llama")   # its GGUF's metadata
 
 
-def peft_state(rank=2, seed=0):
-    """A PEFT LoRA state for one layer of width 16, 2 query heads of 8 and 1 KV head, MLP 24."""
-    rng = np.random.default_rng(seed)
-    dims = {"self_attn.q_proj": (16, 16), "self_attn.k_proj": (16, 8), "self_attn.v_proj": (16, 8),
-            "self_attn.o_proj": (16, 16), "mlp.gate_proj": (16, 24), "mlp.up_proj": (16, 24),
-            "mlp.down_proj": (24, 16)}
-    state = {}
-    for module, (n_in, n_out) in dims.items():
-        prefix = f"base_model.model.model.layers.0.{module}"
-        state[f"{prefix}.lora_A.weight"] = rng.standard_normal((rank, n_in)).astype(np.float32)
-        state[f"{prefix}.lora_B.weight"] = rng.standard_normal((n_out, rank)).astype(np.float32)
-    return state
-
-
 def test_a_gemma3_adapter_names_its_architecture_and_keeps_the_q_and_k_rows_as_peft_has_them(tmp_path):
-    state = peft_state()
+    state = small_state(n_layer=1)
     path = lora_gguf.write_adapter(tmp_path / "g.gguf", state, alpha=4.0,
                                    shape=lora_gguf.BaseShape(1, 2, 1, "gemma3"))
     metadata, tensors = lora_gguf.read_adapter(path)

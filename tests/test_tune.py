@@ -13,6 +13,7 @@ import pytest
 import checkpoints
 import corpus
 import tune
+from gguf_lora import small_state
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -79,21 +80,6 @@ def test_tensors_llama_cpp_would_refuse_are_rejected_with_the_reason(peft_name):
 
 
 # ----------------------------------------------------------------------------- GGUF files
-
-def small_state(rank=2, n_layer=2, seed=0):
-    """A PEFT-style LoRA state for a llama with width 16, 2 heads of 8, 1 KV head, MLP 24."""
-    rng = np.random.default_rng(seed)
-    dims = {"self_attn.q_proj": (16, 16), "self_attn.k_proj": (16, 8), "self_attn.v_proj": (16, 8),
-            "self_attn.o_proj": (16, 16), "mlp.gate_proj": (16, 24), "mlp.up_proj": (16, 24),
-            "mlp.down_proj": (24, 16)}
-    state = {}
-    for layer in range(n_layer):
-        for module, (n_in, n_out) in dims.items():
-            prefix = f"base_model.model.model.layers.{layer}.{module}"
-            state[f"{prefix}.lora_A.weight"] = rng.standard_normal((rank, n_in)).astype(np.float32)
-            state[f"{prefix}.lora_B.weight"] = rng.standard_normal((n_out, rank)).astype(np.float32)
-    return state
-
 
 def test_adapter_file_has_the_metadata_names_and_shapes_llama_cpp_checks(tmp_path):
     import lora_gguf
