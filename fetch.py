@@ -94,6 +94,15 @@ MODELS = {
 DEFAULT_MODEL = "smollm2-135m"
 
 
+def registered(name: str) -> ModelFile | None:
+    """The registry entry that `name` names: an alias, or a model file's path or name (with or
+    without .gguf); None for any other model."""
+    if name in MODELS:
+        return MODELS[name]
+    file = Path(name).name
+    return next((m for m in MODELS.values() if file in (m.filename, Path(m.filename).stem)), None)
+
+
 def fetch_command(alias: str) -> str:
     """The command that fetches a registry model, for messages about a missing file."""
     make = "make model" if alias == DEFAULT_MODEL else f"make model MODEL={alias}"

@@ -305,9 +305,10 @@ class LlamaBackend(Backend):
     `model` is an alias from fetch.MODELS (its sha256 is checked) or a path. `threads` is used for
     decoding and `threads_batch` for prompt processing (default: `default_threads()`, and
     threads_batch follows threads). Thread counts and n_batch do not change greedy outputs, so they
-    are not part of the identity. A registry model whose entry turns weight repacking off (Gemma 3,
-    `fetch.ModelFile.repack`) is loaded without it and says so in its identity (`repack: false`); nor does `prefix_cache` (MB of saved KV states restored by prefix,
-    llm_prefix.py; 0 turns it off), measured byte-identical.
+    are not part of the identity; nor does `prefix_cache` (MB of saved KV states restored by prefix,
+    llm_prefix.py; 0 turns it off), measured byte-identical. A registry model whose entry turns
+    weight repacking off (Gemma 3, `fetch.ModelFile.repack`; found by sha256, so a path works too)
+    is loaded without it and says so in its identity (`repack: false`).
     """
 
     def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,

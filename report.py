@@ -37,7 +37,6 @@ ABLATIONS = ("mldt", "mldt-goal", "mldt-task")
 PALETTE = ("#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1",
            "#ff9da7", "#9c755f", "#bab0ac")
 NO_MODEL = "no model"
-KNOWN_MODELS = {Path(m.filename).stem: m for m in fetch.MODELS.values()}   # file stem -> registry entry
 HEAD = ["method", "model", "configuration"]
 ONLY_A_FIGURE = ("The paper gives these results only as a figure, without numbers; "
                  "only the kit's values are shown.")
@@ -107,7 +106,7 @@ def model_of(key) -> str:
 
 def model_label(model: str) -> str:
     """A model file as rows name it: the registry's family and size ("Gemma 3 270M"), else the file."""
-    known = KNOWN_MODELS.get(model)
+    known = fetch.registered(model)
     return known.label if known else ("-" if model == NO_MODEL else model)
 
 
@@ -120,7 +119,7 @@ def ordered_keys(cells: dict) -> list[tuple[str, str]]:
 
 def ordered_model(model: str) -> tuple:
     """Known models by size, then other files by name."""
-    known = KNOWN_MODELS.get(model)
+    known = fetch.registered(model)
     return (known.params_m, "") if known else (math.inf, model)
 
 
@@ -374,7 +373,7 @@ def kit_series(cells: dict, keys, values) -> list[dict]:
 
 
 def kit_note(cells: dict) -> str:
-    models = sorted({model_of(k) for k in cells} - {NO_MODEL}, key=lambda m: ordered_model(m))
+    models = sorted({model_of(k) for k in cells} - {NO_MODEL}, key=ordered_model)
     named = [f"{model_label(m)} ({m})" if model_label(m) != m else m for m in models]
     return (f"kit rows: {', '.join(named) or NO_MODEL}; -ft: with the method's fine-tuned adapter; "
             "N=k: with k retrieved demos. Full configurations in the tables.")

@@ -226,18 +226,11 @@ def base_shape(path: Path) -> lora_gguf.BaseShape:
         raise TuneError(f"{path.name}: {err}; the kit trains {', '.join(fetch.MODELS)}") from None
 
 
-def model_entry(base: str) -> "fetch.ModelFile | None":
-    """The registry entry of `base`, an alias or the path of a registered model file."""
-    if base in fetch.MODELS:
-        return fetch.MODELS[base]
-    return next((m for m in fetch.MODELS.values() if m.filename == Path(base).name), None)
-
-
 def licence_metadata(base: str) -> dict[str, str]:
     """GGUF metadata an adapter of `base` must carry: for a model under terms of its own (Gemma's),
     `general.license` as the base GGUF has it and the notice those terms require
     (fetch.ModelFile.notice); nothing for the others, so their adapters stay as they were."""
-    entry = model_entry(base)
+    entry = fetch.registered(base)
     if entry is None or not entry.notice:
         return {}
     licence = lora_gguf.read_scalars(base_model_path(base)).get("general.license", entry.licence)
@@ -246,7 +239,7 @@ def licence_metadata(base: str) -> dict[str, str]:
 
 def notice_fields(base: str) -> dict[str, str]:
     """Manifest fields of an adapter of a model under terms of its own: the licence and its notice."""
-    entry = model_entry(base)
+    entry = fetch.registered(base)
     return {"licence": entry.licence, "notice": entry.notice} if entry and entry.notice else {}
 
 
