@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Sequence
 
 import fetch
+import runaway
 from grammar import GrammarError
 from llm import Backend, LlamaBackend, LLMError
 from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
@@ -28,7 +29,8 @@ from llm_batch import BatchedLlamaBackend
 from llm_http import HTTPBackend
 
 MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
-_INT, _NUMBER, _TEXT, _BOOL = "an integer", "a number", "a string", "true or false"
+_INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
+_LOOP = "true, false or a runaway rule (" + ", ".join(sorted(runaway.RULES)) + ")"
 # Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
 # (llm_http.py) settings share these names; null passes where the backend's own default is null.
 SETTINGS = {
@@ -40,7 +42,7 @@ SETTINGS = {
     "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
     "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
     "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
-    "loop_stop": (_BOOL, None, None), "parallel": (_INT, 1, 256), "prefix_cache": (_INT, 0, 1048576),
+    "loop_stop": (_LOOP, None, None), "parallel": (_INT, 1, 256), "prefix_cache": (_INT, 0, 1048576),
 }
 
 
@@ -52,8 +54,8 @@ def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
     if kind == _TEXT:
         fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
         allowed = "a non-empty string"
-    elif kind == _BOOL:
-        fits, allowed = isinstance(value, bool), _BOOL
+    elif kind == _LOOP:
+        fits, allowed = isinstance(value, bool) or (isinstance(value, str) and value in runaway.RULES), _LOOP
     else:
         fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
             and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \

@@ -308,7 +308,8 @@ class LlamaBackend(Backend):
     are not part of the identity; nor does `prefix_cache` (MB of saved KV states restored by prefix,
     llm_prefix.py; 0 turns it off), measured byte-identical. A registry model whose entry turns
     weight repacking off (Gemma 3, `fetch.ModelFile.repack`; found by sha256, so a path works too)
-    is loaded without it and says so in its identity (`repack: false`).
+    is loaded without it and says so in its identity (`repack: false`). `loop_stop`: the runaway
+    stop (runaway.py), True for runaway.RULE, a name of runaway.RULES for that version, False off.
     """
 
     def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,
@@ -316,7 +317,7 @@ class LlamaBackend(Backend):
                  threads_batch: int | None = None, n_batch: int = 512, temperature: float = 0.0,
                  top_k: int = 40, top_p: float = 0.95, min_p: float = 0.05, repeat_penalty: float = 1.0,
                  penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None,
-                 loop_stop: bool = True, prefix_cache: int = llm_prefix.DEFAULT_MB):
+                 loop_stop: bool | str = True, prefix_cache: int = llm_prefix.DEFAULT_MB):
         if n_ctx < 16:
             raise LLMError(f"n_ctx={n_ctx} is too small; use the model's context or a few thousand tokens")
         if penalty_last_n == 0 or penalty_last_n < -1:
@@ -352,9 +353,12 @@ class LlamaBackend(Backend):
         self.repack = next((m.repack for m in fetch.MODELS.values() if m.sha256 == sha), True)
         if not self.repack:                # absent when on: llama.cpp's default, every shipped SmolLM2 run
             self._identity["repack"] = False
-        self.loop_stop = bool(loop_stop)
+        self.loop_stop = runaway.RULE if loop_stop is True else loop_stop or None
         if self.loop_stop:                 # absent when off: the identities recorded before it existed
-            self._identity["loop_stop"] = runaway.RULE
+            if self.loop_stop not in runaway.RULES:
+                raise LLMError(f"loop_stop {loop_stop!r}: give true, false or a runaway rule "
+                               f"({', '.join(sorted(runaway.RULES))})")
+            self._identity["loop_stop"] = self.loop_stop
         self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
         self._grammars: dict[str, Any] = {}
         # saved KV states restored by prefix (llm_prefix.py); in the identity only if they could change answers
@@ -470,7 +474,7 @@ class LlamaBackend(Backend):
                 self._prefix.save()
         choice, usage = out["choices"][0], out["usage"]
         text, reason = choice["text"], choice["finish_reason"] or "stop"
-        if self.loop_stop and (end := runaway.loop_end(text)) is not None:
+        if self.loop_stop and (end := runaway.loop_end(text, self.loop_stop)) is not None:
             text, reason = text[:end], "loop"
         return Completion(text, usage["prompt_tokens"], usage["completion_tokens"],
                           time.perf_counter() - start, reason, key)
@@ -481,7 +485,7 @@ class LlamaBackend(Backend):
         loop ends at least one stop sequence's length before the end of the text, and no stop
         sequence lies in between. `complete` then cuts the text where the loop ends, which is exactly
         where the rule cuts the full completion (the text is a prefix of it)."""
-        watch, decoder = runaway.LoopWatch(), codecs.getincrementaldecoder("utf-8")(errors="ignore")
+        watch, decoder = runaway.LoopWatch(self.loop_stop), codecs.getincrementaldecoder("utf-8")(errors="ignore")
         state = {"seen": prompt_tokens, "text": ""}
         margin = max((len(s) for s in stop), default=1) - 1
 
@@ -502,7 +506,7 @@ class LlamaBackend(Backend):
         pieces join to the text a plain call returns (llama-cpp-python holds back what could begin a
         stop sequence), so the cut is the one `cut_when_decided` and `runaway.loop_end` find in it."""
         stream = self.llama.create_completion(tokens, stream=True, **request)
-        watch = runaway.LoopWatch() if self.loop_stop else None
+        watch = runaway.LoopWatch(self.loop_stop) if self.loop_stop else None
         text, reason, checked = "", "stop", 0
         try:
             for chunk in stream:

@@ -40,6 +40,7 @@ import fetch
 import llm
 import mldt
 import report
+import runaway
 from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
 from kit import LLM_METHODS, METHODS, ROOT
@@ -68,6 +69,15 @@ def transcript_name(model: str, adapter: str | None = None) -> str:
     stem = Path(model).name
     stem = stem[:-5] if stem.endswith(".gguf") else stem
     return stem + (f"+{Path(adapter).stem}" if adapter else "") + ".jsonl.gz"
+
+
+def store_loop_rule(transcripts: Path, store: str) -> str | bool:
+    """The runaway rule (runaway.py) of the shipped rows recorded in `store`, so that a live run that
+    grows them keeps their rule: one backend serves every row of a store. runaway.RULE where no
+    shipped row, or rows under several rules, name one; False where they ran without the stop."""
+    rules = {manifest["backend"].get("loop_stop", False)
+             for _, _, manifest, path in shipped_runs(transcripts) if path.name == store}
+    return rules.pop() if len(rules) == 1 else runaway.RULE
 
 
 def recording_backend(backend, path: Path):
@@ -206,7 +216,7 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
                 continue
             manifest, transcript = shipped[(name, dataset)]
             # compare with the model under the run's runaway stop: full completions with full ones
-            opened = (adapter, "loop_stop" in manifest["backend"])
+            opened = (adapter, manifest["backend"].get("loop_stop", False))
             if opened not in backends:
                 backends[opened] = live or evaluate.open_model(method, model, adapter,
                                                                settings={"loop_stop": opened[1]})
@@ -278,7 +288,7 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
     model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
     grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
     where it stopped). `backend` stands in for every model (tests); by default each model and
-    adapter is opened once. `parallel`: tasks planned at once, their calls decoded together
+    adapter is opened once, with the runaway rule of the rows shipped from its store (store_loop_rule). `parallel`: tasks planned at once, their calls decoded together
     (evaluate.run; the same records and transcript entries as one at a time)."""
     plan = LIVE_PLAN + tuned_plan(model) if plan is None else plan
     dirs, stores = [], {}
@@ -289,7 +299,9 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
         if method != "oracle":
             if adapter not in stores:
                 store = transcripts / transcript_name(model, adapter)
-                live_backend = backend or evaluate.open_model(method, model, adapter, parallel=parallel)
+                rule = store_loop_rule(transcripts, store.name)
+                live_backend = backend or evaluate.open_model(method, model, adapter, parallel=parallel,
+                                                              settings={"loop_stop": rule})
                 stores[adapter] = recording_backend(live_backend, store)
             live = stores[adapter]
         for dataset in DATASETS:

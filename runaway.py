@@ -8,6 +8,11 @@ is on, so its completions are never mixed with full ones):
     the text ends with the same block of MIN_BLOCK..MAX_BLOCK characters repeated REPEATS times in a
     row, and the repeats span at least MIN_SPAN characters (a short block must repeat more often)
 
+Each version of the rule keeps its name and constants in RULES, so that a row keeps the rule it was
+run with and a replay cuts as its run did. `loop-v1` looked for blocks of up to 256 characters: Gemma
+3 270M repeats two subgoals' four lines (about 290 characters) to its 4,096-token cap, 11 minutes a
+call on one core. `loop-v2`, the default (RULE), looks for blocks of up to 1,024.
+
 It is checked after every character, so the cut is a property of the text alone, not of how the
 model's tokens split it: cutting a full completion afterwards (`loop_end(text)`) gives exactly the text
 a live run stops at (`LoopWatch.feed`, chunk by chunk), since greedy decoding makes the live text a
@@ -18,11 +23,29 @@ from __future__ import annotations
 
 import numpy as np
 
-RULE = "loop-v1"          # names the rule and its constants; change it with any of them
 MIN_BLOCK = 8             # characters: a shorter block is ordinary text ("....", "==")
-MAX_BLOCK = 256           # characters: the longest repeated block looked for
+MAX_BLOCK = 1024          # characters: the longest repeated block looked for
 REPEATS = 3
 MIN_SPAN = 512            # characters: a model may stutter a phrase a few times and then go on
+# rule name -> (MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN); a name is never reused for other constants
+RULES = {"loop-v1": (MIN_BLOCK, 256, REPEATS, MIN_SPAN), "loop-v2": (MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN)}
+RULE = "loop-v2"          # the rule of new runs
+
+
+def finds_all(rule: str) -> list[str]:
+    """The other rules of RULES whose every loop `rule` finds too, no later: the same constants but
+    a shorter MAX_BLOCK. A completion one of them cut (or let run) is then a prefix of the full text
+    long enough to cut under `rule` (a replay derives one from the other)."""
+    low, high, repeats, span = constants(rule)
+    return sorted(name for name, (low_, high_, repeats_, span_) in RULES.items()
+                  if name != rule and (low_, repeats_, span_) == (low, repeats, span) and high_ <= high)
+
+
+def constants(rule: str) -> tuple[int, int, int, int]:
+    """(MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN) of a rule named in RULES, else a ValueError."""
+    if rule not in RULES:
+        raise ValueError(f"unknown runaway rule {rule!r}: this kit knows {', '.join(sorted(RULES))}")
+    return RULES[rule]
 
 
 class LoopWatch:
@@ -32,14 +55,15 @@ class LoopWatch:
     that ends with a repeated block, if that prefix ends inside `piece` (else None). Once it has
     answered, the watch is done and answers the same for every later piece."""
 
-    def __init__(self):
+    def __init__(self, rule: str = RULE):
+        min_block, max_block, repeats, min_span = constants(rule)
         self._codes = np.zeros(1024, dtype=np.int32)
-        self._size = 0
-        self._blocks = np.arange(MIN_BLOCK, MAX_BLOCK + 1)
+        self._size, self._min_block = 0, min_block
+        self._blocks = np.arange(min_block, max_block + 1)
         # _run[i]: how many characters in a row equal the one _blocks[i] characters before them
         self._run = np.zeros(len(self._blocks), dtype=np.int64)
         # a run of k characters equal to those a block before means the last k + block characters repeat
-        self._need = np.maximum((REPEATS - 1) * self._blocks, MIN_SPAN - self._blocks)
+        self._need = np.maximum((repeats - 1) * self._blocks, min_span - self._blocks)
         self.end: int | None = None
 
     def feed(self, piece: str) -> int | None:
@@ -47,7 +71,7 @@ class LoopWatch:
             return self.end
         for char in piece:
             self._push(ord(char))
-            usable = self._blocks[: max(0, min(len(self._blocks), self._size - MIN_BLOCK))]
+            usable = self._blocks[: max(0, min(len(self._blocks), self._size - self._min_block))]
             if not len(usable):
                 continue
             n = len(usable)
@@ -65,26 +89,28 @@ class LoopWatch:
         self._size += 1
 
 
-def loop_end(text: str) -> int | None:
-    """The length of the shortest prefix of `text` that ends in a loop, or None: what LoopWatch
-    finds fed the whole text, computed a block length at a time over the whole text (a replay cuts
-    every recorded completion, so this is the fast path; tests/test_runaway.py checks they agree)."""
-    if len(text) < MIN_SPAN:                  # a loop spans MIN_SPAN characters at least
+def loop_end(text: str, rule: str = RULE) -> int | None:
+    """The length of the shortest prefix of `text` that ends in a loop under `rule`, or None: what
+    LoopWatch finds fed the whole text, computed a block length at a time over the whole text (a
+    replay cuts every recorded completion, so this is the fast path; tests/test_runaway.py checks
+    they agree)."""
+    min_block, max_block, repeats, min_span = constants(rule)
+    if len(text) < min_span:                  # a loop spans min_span characters at least
         return None
     codes = np.frombuffer(text.encode("utf-32-le"), dtype=np.uint32)
     positions = np.arange(len(codes))
     best = None
-    for block in range(MIN_BLOCK, min(MAX_BLOCK, len(codes) - 1) + 1):
+    for block in range(min_block, min(max_block, len(codes) - 1) + 1):
         same = codes[block:] == codes[:-block]           # same[j]: character j + block repeats j
         # the run of repeats ending at j: j minus the last j' <= j where the character did not repeat
         last_break = np.maximum.accumulate(np.where(same, -1, positions[:len(same)]))
-        hits = np.flatnonzero(positions[:len(same)] - last_break >= max((REPEATS - 1) * block, MIN_SPAN - block))
+        hits = np.flatnonzero(positions[:len(same)] - last_break >= max((repeats - 1) * block, min_span - block))
         if len(hits) and (best is None or hits[0] + block + 1 < best):
             best = int(hits[0]) + block + 1
     return best
 
 
-def cut(text: str) -> tuple[str, bool]:
-    """(text up to where the loop is first visible, whether it was cut)."""
-    end = loop_end(text)
+def cut(text: str, rule: str = RULE) -> tuple[str, bool]:
+    """(text up to where the loop is first visible under `rule`, whether it was cut)."""
+    end = loop_end(text, rule)
     return (text, False) if end is None else (text[:end], True)

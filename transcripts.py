@@ -296,10 +296,10 @@ def _lock(fd: int) -> None:
 
 
 
-def derive(record: Mapping, recut: Until | None, loop: bool) -> dict | None:
+def derive(record: Mapping, recut: Until | None, loop: str | None) -> dict | None:
     """A recorded completion as a live call with `recut` as its `until` (None: the recorded one)
-    and with (`loop`) or without the runaway stop would have ended it, or None where that call would
-    have gone on past the recorded text. The call ends at the first of: the first newline where
+    and with the runaway rule `loop` (a name of runaway.RULES) or without it (None) would have ended
+    it, or None where that call would have gone on past the recorded text. The call ends at the first of: the first newline where
     `recut` holds (or, without `recut`, the recorded "decided" end), the rule's loop end (a decided
     end wins a tie, as in a live stream), else where the record ended if it was the whole completion."""
     text, reason = record["text"], record["finish_reason"]
@@ -308,7 +308,7 @@ def derive(record: Mapping, recut: Until | None, loop: bool) -> dict | None:
         decided = len(cut) if cut is not None else None
     else:
         decided = len(text) if reason == "decided" else None
-    end = runaway.loop_end(text) if loop else None
+    end = runaway.loop_end(text, loop) if loop else None
     if decided is not None and (end is None or decided <= end):
         return {**record, "text": text[:decided], "finish_reason": "decided"}
     if end is not None:
@@ -394,12 +394,16 @@ class ReplayBackend(Backend):
     def _derived(self, prompt, max_tokens, stop, grammar, until) -> dict | None:
         """The completion a live call would give, derived from one the store holds for the same prompt
         and parameters under another stop rule: without the runaway stop (where this backend has it:
-        the text is cut where the rule first sees a loop), or under one of `until.earlier` (re-cut at
-        the first newline where `until` holds). Decoding is greedy, so every recorded text is the start
-        of the same full completion; one whose continuation the derivation would need is no use. Token
-        counts and seconds stay the recorded ones."""
-        loop = "loop_stop" in self._identity
-        identities = [self._identity] + ([{k: v for k, v in self._identity.items() if k != "loop_stop"}]
+        the text is cut where the rule first sees a loop, or under a rule that finds fewer loops,
+        runaway.finds_all), or under one of `until.earlier` (re-cut at the first newline where `until`
+        holds). Decoding is greedy, so every recorded text is the start of the same full completion;
+        one whose continuation the derivation would need is no use. Token counts and seconds stay the
+        recorded ones."""
+        loop = self._identity.get("loop_stop")
+        if loop is not None and loop not in runaway.RULES:
+            return None                          # a rule this kit does not know: only exact keys
+        full = {k: v for k, v in self._identity.items() if k != "loop_stop"}
+        identities = [self._identity] + ([full] + [{**full, "loop_stop": rule} for rule in runaway.finds_all(loop)]
                                          if loop else [])
         # (identity, the check it recorded under, whether to re-cut): the same check without the
         # stop, then every earlier check with and without it (the caller looked up the exact key)

@@ -55,11 +55,12 @@ def shipped_rows() -> dict[str, dict[str, tuple[dict, Path]]]:
 
 
 def runaway_tasks(manifest: dict, transcript: Path, tasks) -> set[str]:
-    """The tasks whose shipped run has a completion that ran to its cap (replayed, no model)."""
+    """The tasks whose shipped run has a runaway completion (replayed, no model): one that ran to its
+    cap, or one the runaway stop cut (`loop`, in the runs made since it is on)."""
     planner, shipped = reproduce.manifest_planner(manifest), reproduce.replay_backend(transcript, manifest["backend"])
     rules = manifest["settings"].get("rules", "mldt")
     return {task.task_id for task in tasks
-            if any(o["finish_reason"] == "length" for o in evaluate.run_task(task, planner, shipped, rules)["outputs"])}
+            if any(o["finish_reason"] in ("length", "loop") for o in evaluate.run_task(task, planner, shipped, rules)["outputs"])}
 
 
 def draw_sample(rows: dict, per_set: int, seed: int) -> dict[str, dict[str, list[str]]]:

@@ -1,17 +1,19 @@
 """Does the runaway stop (runaway.py) ever change a task's outcome? Checked on every shipped run.
 
-    .venv/bin/python bench/runaway_proof.py [--runs NAME ...] [--rules-now]
+    .venv/bin/python bench/runaway_proof.py [--rule loop-v2] [--runs NAME ...] [--rules-now]
 
 Every shipped run (data/transcripts/<run>/<set>.manifest.json) is replayed task by task twice through
 the same planner and executor: once as shipped, once with every completion cut where the rule first
-sees a loop (what a live run with the rule on would have received, since decoding is greedy). A task
+sees a loop under `--rule` (default runaway.RULE; what a live run with the rule on would have
+received, since decoding is greedy). A run made with the stop on already holds its own rule's cuts, so
+for it the check compares `--rule` with the run's rule. A task
 none of whose completions the rule cuts is the same by construction; every other one is compared on
 success, executability, the failing step, its error type, goal-condition recall and the unmet goal
 conditions. A cut that makes the planner ask for a completion the transcript lacks is counted apart
-(`missing`): its outcome cannot be checked without the model. Writes results/bench/runaway.json and
+(`missing`): its outcome cannot be checked without the model. Writes results/bench/runaway-RULE.json and
 prints "N of N identical" over the tasks the rule touches, and over the completions that ran to their
 token cap. Each run is scored (and its decided check made) under the rule options its manifest
-records (evaluate.run_rules); `--rules-now` uses today's defaults instead (writes runaway-now.json).
+records (evaluate.run_rules); `--rules-now` uses today's defaults instead (runaway-RULE-now.json).
 """
 from __future__ import annotations
 
@@ -30,26 +32,26 @@ import reproduce  # noqa: E402
 import runaway  # noqa: E402
 import sim  # noqa: E402
 
-OUT = evaluate.ROOT / "results" / "bench" / "runaway.json"
+OUT = evaluate.ROOT / "results" / "bench"
 OUTCOME = ("success", "executable", "failed_step", "error_type", "gcr", "unmet")
 
 
 class LoopCut:
     """Answers as `inner` does, with each text cut where the runaway rule first fires."""
 
-    def __init__(self, inner):
-        self.inner = inner
+    def __init__(self, inner, rule: str):
+        self.inner, self.rule = inner, rule
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         done = self.inner.complete(prompt, max_tokens, stop=stop, grammar=grammar, until=until)
-        text, was_cut = runaway.cut(done.text)
+        text, was_cut = runaway.cut(done.text, self.rule)
         return replace(done, text=text, finish_reason="loop") if was_cut else done
 
     def __getattr__(self, name):
         return getattr(self.inner, name)
 
 
-def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = False) -> dict:
+def check_run(manifest: dict, transcript: Path, dataset: str, rule: str, rules_now: bool = False) -> dict:
     settings = manifest["settings"]
     rules, options = evaluate.run_rules(settings)
     if rules_now:
@@ -66,7 +68,7 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = 
         except llm.TranscriptMissing:         # under other rules than the row's: a cut that now goes on
             counts["not_replayed"].append(task.task_id)
             continue
-        ends = [runaway.loop_end(o["text"] or "") for o in full["outputs"]]
+        ends = [runaway.loop_end(o["text"] or "", rule) for o in full["outputs"]]
         for output, end in zip(full["outputs"], ends):
             text = output["text"] or ""
             counts["chars"] += len(text)
@@ -82,7 +84,7 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = 
             continue
         counts["touched"] += 1
         try:
-            short = evaluate.run_task(task, planner, LoopCut(shipped), rules, options)
+            short = evaluate.run_task(task, planner, LoopCut(shipped, rule), rules, options)
         except llm.TranscriptMissing:
             counts["missing"].append(task.task_id)
             continue
@@ -96,6 +98,8 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rules_now: bool = 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--rule", default=runaway.RULE, choices=sorted(runaway.RULES),
+                        help=f"the runaway rule to check (default {runaway.RULE})")
     parser.add_argument("--runs", nargs="*", help="shipped run names (default: all)")
     parser.add_argument("--rules-now", action="store_true", help="score under today's rule defaults")
     args = parser.parse_args(argv)
@@ -105,7 +109,7 @@ def main(argv=None) -> int:
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
         if args.runs and name not in args.runs:
             continue
-        counts = check_run(manifest, transcript, dataset, args.rules_now)
+        counts = check_run(manifest, transcript, dataset, args.rule, args.rules_now)
         capped |= counts["capped"]
         capped_cut |= counts["capped_cut"]
         cut.update(counts.pop("cut"))
@@ -123,18 +127,20 @@ def main(argv=None) -> int:
     total.update(capped=len(capped), capped_cut=len(capped_cut), completions_cut=len(cut),
                  model_hours_cut=round(sum(s for s, _ in cut.values()) / 3600, 2),
                  model_hours_after_cut=round(sum(s * share for s, share in cut.values()) / 3600, 2))
-    print(f"runaway rule {runaway.RULE}: {total['identical']} of {checked} tasks identical in outcome "
+    print(f"runaway rule {args.rule}: {total['identical']} of {checked} tasks identical in outcome "
           f"({total['touched']} tasks touched, {total['missing']} need completions the transcripts lack; "
           f"{total['not_replayed']} tasks not replayed in full under these rules); "
           f"the rule cuts {total['capped_cut']} of {total['capped']} completions that ran to their cap" +
           ("" if args.rules_now else    # re-cut completions have no stored time of their own
            f"; the {total['completions_cut']} completions it cuts took {total['model_hours_cut']} model-hours, "
            f"at least {total['model_hours_after_cut']} of them after the cut"))
-    out = OUT.with_name("runaway-now.json") if args.rules_now else OUT
-    evaluate.write_json_atomic(out, {"rule": runaway.RULE, "min_block": runaway.MIN_BLOCK,
-                                     "max_block": runaway.MAX_BLOCK, "repeats": runaway.REPEATS,
+    out = OUT / (f"runaway-{args.rule}" + ("-now" if args.rules_now else "") + ".json")
+    min_block, max_block, repeats, min_span = runaway.constants(args.rule)
+    evaluate.write_json_atomic(out, {"rule": args.rule, "min_block": min_block, "max_block": max_block,
+                                     "repeats": repeats, "min_span": min_span,
                                      "total": total, "runs": rows,
-                                     "command": "python bench/runaway_proof.py" + (" --rules-now" if args.rules_now else ""),
+                                     "command": f"python bench/runaway_proof.py --rule {args.rule}" +
+                                                (" --rules-now" if args.rules_now else ""),
                                      "seconds": round(time.perf_counter() - started, 1)})
     return 0 if total["differ"] == 0 else 1
 

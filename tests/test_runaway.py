@@ -31,7 +31,7 @@ def test_a_repeated_block_is_cut_once_it_spans_the_minimum():
 
 
 def test_a_long_block_must_repeat_three_times():
-    block = "".join(chr(ord("a") + i % 26) + str(i) for i in range(90))[:runaway.MAX_BLOCK]
+    block = "".join(chr(ord("a") + i % 26) + str(i) for i in range(400))[:runaway.MAX_BLOCK]
     assert len(block) == runaway.MAX_BLOCK
     assert loop_end(block * 2 + block[:-1]) is None
     assert loop_end(block * 3) == 3 * len(block)
@@ -122,10 +122,50 @@ def test_an_answer_without_a_loop_is_the_same_with_the_stop(pair):
     assert (first.text, first.tokens_out, first.finish_reason) == (second.text, second.tokens_out, second.finish_reason)
 
 
-def test_the_setting_takes_true_or_false_only():
-    backends.check_setting("loop_stop", False)
-    with pytest.raises(llm.LLMError, match="loop_stop takes true or false"):
-        backends.check_setting("loop_stop", 1)
+def test_the_setting_takes_true_false_or_a_rule_name():
+    for value in (False, True, "loop-v1", runaway.RULE):
+        backends.check_setting("loop_stop", value)
+    for value in (1, "loop-v9", ["loop-v1"]):
+        with pytest.raises(llm.LLMError, match=r"loop_stop takes true, false or a runaway rule \(loop-v1, loop-v2\)"):
+            backends.check_setting("loop_stop", value)
+
+
+# Gemma 3 270M's runaway: two subgoals' four lines, 290 characters, again and again to the token cap
+SUBGOALS = ("# grab the first poundcake\ngrab poundcake(id:98) in kitchen(id:32)\n"
+            "# put the first poundcake in fridge\nput poundcake(id:98) in fridge(id:32)\n"
+            "# grab the second poundcake\ngrab poundcake(id:99) in kitchen(id:32)\n"
+            "# put the second poundcake in fridge\nput poundcake(id:99) in fridge(id:32)\n")
+
+
+def test_each_rule_keeps_its_constants_and_v2_finds_the_longer_loops():
+    looped = "# the goal: " + SUBGOALS * 12
+    assert runaway.RULES["loop-v1"] == (8, 256, 3, 512) and runaway.RULE == "loop-v2"
+    assert len(SUBGOALS) > 256 and loop_end(looped, "loop-v1") is None
+    assert loop_end(looped) == len("# the goal: ") + 3 * len(SUBGOALS)
+    short = "# plan: " + LINE * 40                      # a loop both rules find, at the same place
+    assert loop_end(short, "loop-v1") == loop_end(short, "loop-v2")
+    assert runaway.finds_all("loop-v2") == ["loop-v1"] and runaway.finds_all("loop-v1") == []
+    watch = runaway.LoopWatch("loop-v1")
+    assert watch.feed(looped) is None
+    with pytest.raises(ValueError, match="unknown runaway rule 'loop-v9'"):
+        runaway.LoopWatch("loop-v9")
+
+
+def test_a_v2_replay_answers_from_what_v1_recorded(tmp_path):
+    """A v1 run's completions (cut by v1, or let run) are prefixes of the full text long enough for
+    v2's cut, so a replay under v2 derives its answers from them; never the other way round."""
+    full = {"kind": "llama.cpp", "model": "m.gguf", "n_ctx": 64}
+    v1 = {**full, "loop_stop": "loop-v1"}
+    looped = "# the goal: " + SUBGOALS * 12            # v1 let it run to its cap
+    short = "# plan: " + LINE * 40
+    store = transcript_store(tmp_path, v1, [("p1", looped, "length", None),
+                                            ("p2", short[:loop_end(short, "loop-v1")], "loop", None)])
+    replay = transcripts.ReplayBackend(store, identity={**full, "loop_stop": "loop-v2"})
+    first, second = replay.complete("p1", 64), replay.complete("p2", 64)
+    assert (first.text, first.finish_reason) == (looped[:loop_end(looped)], "loop")
+    assert (second.text, second.finish_reason) == (short[:loop_end(short)], "loop")
+    with pytest.raises(llm.TranscriptMissing):
+        transcripts.ReplayBackend(store, identity={**full, "loop_stop": "loop-v9"}).complete("p1", 64)
 
 
 @needs_model

@@ -11,6 +11,7 @@ import datagen
 import evaluate
 import llm
 import reproduce
+import runaway
 
 FIRST = 3          # tasks replayed per shipped run: every run ships at least its first 25
 
@@ -33,7 +34,8 @@ def test_every_shipped_run_replays_from_its_transcript(replayed):
     for (name, dataset), (manifest, records) in sorted(replayed.items()):
         assert [r["task_id"] for r in records] == [t.task_id for t in first_tasks(dataset)], name
         assert all(r["calls"] >= 1 and r["outputs"] for r in records), name   # answered, not skipped
-        assert manifest["settings"]["method"] == name.split("-smollm2")[0], name
+        settings = manifest["settings"]
+        assert name.split("-" + settings["model"])[0] == settings["method"], name
 
 
 def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
@@ -48,3 +50,10 @@ def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
                                                             for p in manifests}
     for name, backend in tuned:
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / backend["adapter"]) == backend["adapter_sha256"], name
+
+
+def test_a_live_run_keeps_the_runaway_rule_of_the_rows_it_grows():
+    """The N=3 rows of the default model were run under loop-v1: growing them keeps it, so that a
+    row never mixes two rules; a store no shipped row names gets today's rule."""
+    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "smollm2-135m.jsonl.gz") == "loop-v1"
+    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "no-such-model.jsonl.gz") == runaway.RULE
