@@ -9,9 +9,12 @@ is on, so its completions are never mixed with full ones):
     row, and the repeats span at least MIN_SPAN characters (a short block must repeat more often)
 
 Each version of the rule keeps its name and constants in RULES, so that a row keeps the rule it was
-run with and a replay cuts as its run did. `loop-v1` looked for blocks of up to 256 characters: Gemma
-3 270M repeats two subgoals' four lines (about 290 characters) to its 4,096-token cap, 11 minutes a
-call on one core. `loop-v2`, the default (RULE), looks for blocks of up to 1,024.
+run with and a replay cuts as its run did. `loop-v1`, the default (RULE), looks for blocks of up to
+256 characters. `loop-v2` (opt-in: `loop_stop="loop-v2"`) also looks for blocks of up to 1,024, which
+must repeat five times: Gemma 3 270M repeats two subgoals' four lines (about 290 characters) to its
+4,096-token cap. It is not the default because it changes some outcomes: a completion that loops on
+a block of actions until its cap leaves a world state that depends on where in the block the cap
+falls, and the cut falls elsewhere (docs/results.md, "Runaway stop").
 
 It is checked after every character, so the cut is a property of the text alone, not of how the
 model's tokens split it: cutting a full completion afterwards (`loop_end(text)`) gives exactly the text
@@ -21,31 +24,59 @@ checks on every shipped completion that the cut never changes a task's outcome (
 """
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
+class Rule(NamedTuple):
+    """One version of the rule: a block of min_block..max_block characters must repeat `repeats`
+    times in a row, spanning min_span characters at least; a block longer than long_block must
+    repeat long_repeats times (a plan may say the same long stretch three times and go on)."""
+    min_block: int
+    max_block: int
+    repeats: int
+    min_span: int
+    long_block: int
+    long_repeats: int
+
+    def needs(self) -> tuple[np.ndarray, np.ndarray]:
+        """(the block lengths, for each the run of characters equal to those a block before that
+        marks a loop: k such characters in a row mean the last k + block characters repeat)."""
+        blocks = np.arange(self.min_block, self.max_block + 1)
+        short = np.maximum((self.repeats - 1) * blocks, self.min_span - blocks)
+        return blocks, np.where(blocks <= self.long_block, short, (self.long_repeats - 1) * blocks)
+
+
 MIN_BLOCK = 8             # characters: a shorter block is ordinary text ("....", "==")
-MAX_BLOCK = 1024          # characters: the longest repeated block looked for
+MAX_BLOCK = 256           # characters: the longest repeated block looked for
 REPEATS = 3
 MIN_SPAN = 512            # characters: a model may stutter a phrase a few times and then go on
-# rule name -> (MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN); a name is never reused for other constants
-RULES = {"loop-v1": (MIN_BLOCK, 256, REPEATS, MIN_SPAN), "loop-v2": (MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN)}
-RULE = "loop-v2"          # the rule of new runs
+# rule name -> its constants; a name is never reused for other constants
+RULES = {"loop-v1": Rule(MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN, MAX_BLOCK, REPEATS),
+         "loop-v2": Rule(MIN_BLOCK, 1024, REPEATS, MIN_SPAN, MAX_BLOCK, 5)}
+RULE = "loop-v1"          # the default: the rule every shipped row ran with
 
 
-def finds_all(rule: str) -> list[str]:
-    """The other rules of RULES whose every loop `rule` finds too, no later: the same constants but
-    a shorter MAX_BLOCK. A completion one of them cut (or let run) is then a prefix of the full text
-    long enough to cut under `rule` (a replay derives one from the other)."""
-    low, high, repeats, span = constants(rule)
-    return sorted(name for name, (low_, high_, repeats_, span_) in RULES.items()
-                  if name != rule and (low_, repeats_, span_) == (low, repeats, span) and high_ <= high)
-
-
-def constants(rule: str) -> tuple[int, int, int, int]:
-    """(MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN) of a rule named in RULES, else a ValueError."""
+def constants(rule: str) -> Rule:
+    """The constants of a rule named in RULES, else a ValueError."""
     if rule not in RULES:
         raise ValueError(f"unknown runaway rule {rule!r}: this kit knows {', '.join(sorted(RULES))}")
     return RULES[rule]
+
+
+def finds_all(rule: str) -> list[str]:
+    """The other rules of RULES whose every loop `rule` finds too, no later: it looks for each of
+    their block lengths and needs no longer a run for it. A completion one of them cut (or let run)
+    is then a prefix of the full text long enough to cut under `rule` (a replay derives one from the
+    other)."""
+    blocks, needs = constants(rule).needs()
+    need_of = dict(zip(blocks.tolist(), needs.tolist()))
+    found = []
+    for name in sorted(set(RULES) - {rule}):
+        other_blocks, other_needs = RULES[name].needs()
+        if all(need_of.get(b, np.inf) <= n for b, n in zip(other_blocks.tolist(), other_needs.tolist())):
+            found.append(name)
+    return found
 
 
 class LoopWatch:
@@ -56,14 +87,11 @@ class LoopWatch:
     answered, the watch is done and answers the same for every later piece."""
 
     def __init__(self, rule: str = RULE):
-        min_block, max_block, repeats, min_span = constants(rule)
         self._codes = np.zeros(1024, dtype=np.int32)
-        self._size, self._min_block = 0, min_block
-        self._blocks = np.arange(min_block, max_block + 1)
+        self._size, self._min_block = 0, constants(rule).min_block
+        self._blocks, self._need = constants(rule).needs()
         # _run[i]: how many characters in a row equal the one _blocks[i] characters before them
         self._run = np.zeros(len(self._blocks), dtype=np.int64)
-        # a run of k characters equal to those a block before means the last k + block characters repeat
-        self._need = np.maximum((repeats - 1) * self._blocks, min_span - self._blocks)
         self.end: int | None = None
 
     def feed(self, piece: str) -> int | None:
@@ -94,17 +122,18 @@ def loop_end(text: str, rule: str = RULE) -> int | None:
     LoopWatch finds fed the whole text, computed a block length at a time over the whole text (a
     replay cuts every recorded completion, so this is the fast path; tests/test_runaway.py checks
     they agree)."""
-    min_block, max_block, repeats, min_span = constants(rule)
-    if len(text) < min_span:                  # a loop spans min_span characters at least
+    if len(text) < constants(rule).min_span:          # a loop spans min_span characters at least
         return None
     codes = np.frombuffer(text.encode("utf-32-le"), dtype=np.uint32)
     positions = np.arange(len(codes))
     best = None
-    for block in range(min_block, min(max_block, len(codes) - 1) + 1):
+    for block, need in zip(*constants(rule).needs()):
+        if block >= len(codes):
+            break
         same = codes[block:] == codes[:-block]           # same[j]: character j + block repeats j
         # the run of repeats ending at j: j minus the last j' <= j where the character did not repeat
         last_break = np.maximum.accumulate(np.where(same, -1, positions[:len(same)]))
-        hits = np.flatnonzero(positions[:len(same)] - last_break >= max((repeats - 1) * block, min_span - block))
+        hits = np.flatnonzero(positions[:len(same)] - last_break >= need)
         if len(hits) and (best is None or hits[0] + block + 1 < best):
             best = int(hits[0]) + block + 1
     return best

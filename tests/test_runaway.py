@@ -31,7 +31,7 @@ def test_a_repeated_block_is_cut_once_it_spans_the_minimum():
 
 
 def test_a_long_block_must_repeat_three_times():
-    block = "".join(chr(ord("a") + i % 26) + str(i) for i in range(400))[:runaway.MAX_BLOCK]
+    block = "".join(chr(ord("a") + i % 26) + str(i) for i in range(90))[:runaway.MAX_BLOCK]
     assert len(block) == runaway.MAX_BLOCK
     assert loop_end(block * 2 + block[:-1]) is None
     assert loop_end(block * 3) == 3 * len(block)
@@ -139,14 +139,14 @@ SUBGOALS = ("# grab the first poundcake\ngrab poundcake(id:98) in kitchen(id:32)
 
 def test_each_rule_keeps_its_constants_and_v2_finds_the_longer_loops():
     looped = "# the goal: " + SUBGOALS * 12
-    assert runaway.RULES["loop-v1"] == (8, 256, 3, 512) and runaway.RULE == "loop-v2"
-    assert len(SUBGOALS) > 256 and loop_end(looped, "loop-v1") is None
-    assert loop_end(looped) == len("# the goal: ") + 3 * len(SUBGOALS)
+    assert runaway.RULES["loop-v1"] == (8, 256, 3, 512, 256, 3) and runaway.RULE == "loop-v1"
+    assert len(SUBGOALS) > 256 and loop_end(looped) is None
+    assert loop_end(looped, "loop-v2") == len("# the goal: ") + 5 * len(SUBGOALS)    # a long block: 5 times
     short = "# plan: " + LINE * 40                      # a loop both rules find, at the same place
-    assert loop_end(short, "loop-v1") == loop_end(short, "loop-v2")
+    assert loop_end(short, "loop-v1") == loop_end(short, "loop-v2") is not None
     assert runaway.finds_all("loop-v2") == ["loop-v1"] and runaway.finds_all("loop-v1") == []
-    watch = runaway.LoopWatch("loop-v1")
-    assert watch.feed(looped) is None
+    watch = runaway.LoopWatch("loop-v2")
+    assert [watch.feed(looped[i:i + 100]) for i in range(0, len(looped), 100)][-1] == loop_end(looped, "loop-v2")
     with pytest.raises(ValueError, match="unknown runaway rule 'loop-v9'"):
         runaway.LoopWatch("loop-v9")
 
@@ -162,8 +162,8 @@ def test_a_v2_replay_answers_from_what_v1_recorded(tmp_path):
                                             ("p2", short[:loop_end(short, "loop-v1")], "loop", None)])
     replay = transcripts.ReplayBackend(store, identity={**full, "loop_stop": "loop-v2"})
     first, second = replay.complete("p1", 64), replay.complete("p2", 64)
-    assert (first.text, first.finish_reason) == (looped[:loop_end(looped)], "loop")
-    assert (second.text, second.finish_reason) == (short[:loop_end(short)], "loop")
+    assert (first.text, first.finish_reason) == (looped[:loop_end(looped, "loop-v2")], "loop")
+    assert (second.text, second.finish_reason) == (short[:loop_end(short, "loop-v2")], "loop")
     with pytest.raises(llm.TranscriptMissing):
         transcripts.ReplayBackend(store, identity={**full, "loop_stop": "loop-v9"}).complete("p1", 64)
 
