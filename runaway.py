@@ -135,7 +135,7 @@ def loop_end(text: str, rule: str = RULE) -> int | None:
         last_break = np.maximum.accumulate(np.where(same, -1, positions[:len(same)]))
         hits = np.flatnonzero(positions[:len(same)] - last_break >= need)
         if len(hits) and (best is None or hits[0] + block + 1 < best):
-            best = int(hits[0]) + block + 1
+            best = int(hits[0] + block + 1)
     return best
 
 

@@ -122,6 +122,9 @@ def main(argv=None) -> int:
               f"{len(counts['missing'])} need a new call; {counts['capped_cut']} of {counts['capped']} capped "
               f"completions cut", file=sys.stderr)
     checked = total["touched"] - total["missing"]
+    # which outcome fields the differing tasks differ in (success, executable, ..., gcr, unmet)
+    total["differ_by_field"] = {field: sum(field in d for counts in rows.values() for d in counts["differ"])
+                                for field in OUTCOME}
     # model time of the completions the rule cuts, and the share of it after the cut (by characters:
     # a lower bound, since the text after the cut sits at the longest, slowest contexts)
     total.update(capped=len(capped), capped_cut=len(capped_cut), completions_cut=len(cut),
@@ -135,9 +138,7 @@ def main(argv=None) -> int:
            f"; the {total['completions_cut']} completions it cuts took {total['model_hours_cut']} model-hours, "
            f"at least {total['model_hours_after_cut']} of them after the cut"))
     out = OUT / (f"runaway-{args.rule}" + ("-now" if args.rules_now else "") + ".json")
-    min_block, max_block, repeats, min_span = runaway.constants(args.rule)
-    evaluate.write_json_atomic(out, {"rule": args.rule, "min_block": min_block, "max_block": max_block,
-                                     "repeats": repeats, "min_span": min_span,
+    evaluate.write_json_atomic(out, {"rule": args.rule, **runaway.constants(args.rule)._asdict(),
                                      "total": total, "runs": rows,
                                      "command": f"python bench/runaway_proof.py --rule {args.rule}" +
                                                 (" --rules-now" if args.rules_now else ""),

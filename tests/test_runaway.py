@@ -142,6 +142,7 @@ def test_each_rule_keeps_its_constants_and_v2_finds_the_longer_loops():
     assert runaway.RULES["loop-v1"] == (8, 256, 3, 512, 256, 3) and runaway.RULE == "loop-v1"
     assert len(SUBGOALS) > 256 and loop_end(looped) is None
     assert loop_end(looped, "loop-v2") == len("# the goal: ") + 5 * len(SUBGOALS)    # a long block: 5 times
+    assert type(loop_end(looped, "loop-v2")) is int                                  # not numpy's: it goes to JSON
     short = "# plan: " + LINE * 40                      # a loop both rules find, at the same place
     assert loop_end(short, "loop-v1") == loop_end(short, "loop-v2") is not None
     assert runaway.finds_all("loop-v2") == ["loop-v1"] and runaway.finds_all("loop-v1") == []
