@@ -52,6 +52,9 @@ class ModelFile(WheelFile):
     # repacked kernels make a greedy answer depend on how the prompt was split into batches, i.e. on
     # what the KV cache held before (docs/backends.md, "Repacked weights").
     repack: bool = True
+    # The runaway rule (runaway.RULES) its backend takes by default: loop-v2 where the model loops on
+    # blocks longer than loop-v1 looks for (docs/results.md, "Runaway stop").
+    loop_stop: str = "loop-v1"
     terms: WheelFile | None = None   # the licence text the model must travel with, kept beside it
     notice: str | None = None        # the notice its terms require on anything distributed with or from it
 
@@ -81,6 +84,7 @@ MODELS = {
         label="Gemma 3 270M",
         params_m=270,
         repack=False,
+        loop_stop="loop-v2",
         terms=WheelFile(
             filename="GEMMA_TERMS.html",
             size=168_357,

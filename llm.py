@@ -309,7 +309,8 @@ class LlamaBackend(Backend):
     llm_prefix.py; 0 turns it off), measured byte-identical. A registry model whose entry turns
     weight repacking off (Gemma 3, `fetch.ModelFile.repack`; found by sha256, so a path works too)
     is loaded without it and says so in its identity (`repack: false`). `loop_stop`: the runaway
-    stop (runaway.py), True for runaway.RULE, a name of runaway.RULES for that version, False off.
+    stop (runaway.py), True for the registry model's rule (`fetch.ModelFile.loop_stop`; runaway.RULE
+    for a model not in it), a name of runaway.RULES for that rule, False off.
     """
 
     def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,
@@ -353,11 +354,12 @@ class LlamaBackend(Backend):
         self.repack = next((m.repack for m in fetch.MODELS.values() if m.sha256 == sha), True)
         if not self.repack:                # absent when on: llama.cpp's default, every shipped SmolLM2 run
             self._identity["repack"] = False
-        self.loop_stop = runaway.RULE if loop_stop is True else loop_stop or None
+        if not (isinstance(loop_stop, bool) or (isinstance(loop_stop, str) and loop_stop in runaway.RULES)):
+            raise LLMError(f"loop_stop {loop_stop!r}: give true, false or a runaway rule "
+                           f"({', '.join(sorted(runaway.RULES))})")
+        model_rule = next((m.loop_stop for m in fetch.MODELS.values() if m.sha256 == sha), runaway.RULE)
+        self.loop_stop = model_rule if loop_stop is True else loop_stop or None
         if self.loop_stop:                 # absent when off: the identities recorded before it existed
-            if self.loop_stop not in runaway.RULES:
-                raise LLMError(f"loop_stop {loop_stop!r}: give true, false or a runaway rule "
-                               f"({', '.join(sorted(runaway.RULES))})")
             self._identity["loop_stop"] = self.loop_stop
         self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
         self._grammars: dict[str, Any] = {}

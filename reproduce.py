@@ -40,7 +40,6 @@ import fetch
 import llm
 import mldt
 import report
-import runaway
 from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
 from kit import LLM_METHODS, METHODS, ROOT
@@ -73,11 +72,17 @@ def transcript_name(model: str, adapter: str | None = None) -> str:
 
 def store_loop_rule(transcripts: Path, store: str) -> str | bool:
     """The runaway rule (runaway.py) of the shipped rows recorded in `store`, so that a live run that
-    grows them keeps their rule: one backend serves every row of a store. runaway.RULE where no
-    shipped row, or rows under several rules, name one; False where they ran without the stop."""
+    grows them keeps their rule: one backend serves every row of a store. True (the model's own
+    rule, fetch.ModelFile.loop_stop) where no shipped row names the store; False where its rows ran
+    without the stop; a RunError where they ran under several rules (one live backend cannot grow
+    them all)."""
     rules = {manifest["backend"].get("loop_stop", False)
              for _, _, manifest, path in shipped_runs(transcripts) if path.name == store}
-    return rules.pop() if len(rules) == 1 else runaway.RULE
+    if len(rules) > 1:
+        raise RunError(f"the shipped rows of {store} ran under several runaway rules "
+                       f"({', '.join(sorted(map(str, rules)))}): grow them with `mldt eval --set loop_stop=...` "
+                       "one rule at a time")
+    return rules.pop() if rules else True
 
 
 def recording_backend(backend, path: Path):
@@ -288,8 +293,9 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
     model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
     grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
     where it stopped). `backend` stands in for every model (tests); by default each model and
-    adapter is opened once, with the runaway rule of the rows shipped from its store (store_loop_rule). `parallel`: tasks planned at once, their calls decoded together
-    (evaluate.run; the same records and transcript entries as one at a time)."""
+    adapter is opened once, with the runaway rule of the rows shipped from its store
+    (store_loop_rule). `parallel`: tasks planned at once, their calls decoded together (evaluate.run;
+    the same records and transcript entries as one at a time)."""
     plan = LIVE_PLAN + tuned_plan(model) if plan is None else plan
     dirs, stores = [], {}
     for at, (method, demos, *rest) in enumerate(plan):

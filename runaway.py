@@ -10,17 +10,18 @@ is on, so its completions are never mixed with full ones):
 
 Each version of the rule keeps its name and constants in RULES, so that a row keeps the rule it was
 run with and a replay cuts as its run did. `loop-v1`, the default (RULE), looks for blocks of up to
-256 characters. `loop-v2` (opt-in: `loop_stop="loop-v2"`) also looks for blocks of up to 1,024, which
-must repeat five times: Gemma 3 270M repeats two subgoals' four lines (about 290 characters) to its
-4,096-token cap. It is not the default because it changes some outcomes: a completion that loops on
-a block of actions until its cap leaves a world state that depends on where in the block the cap
-falls, and the cut falls elsewhere (docs/results.md, "Runaway stop").
+256 characters. `loop-v2` (Gemma 3 270M's, fetch.ModelFile.loop_stop) also looks for blocks of up to
+1,024, which must repeat five times: Gemma repeats two subgoals' four lines (about 290 characters)
+to its 4,096-token cap. It is not the default because it changes some goal-condition recalls: a
+completion that loops on a block of actions until its cap leaves a world state that depends on
+where in the block the cap falls, and the cut falls elsewhere (docs/results.md, "Runaway stop").
 
 It is checked after every character, so the cut is a property of the text alone, not of how the
 model's tokens split it: cutting a full completion afterwards (`loop_end(text)`) gives exactly the text
 a live run stops at (`LoopWatch.feed`, chunk by chunk), since greedy decoding makes the live text a
-prefix of the full one. Such a completion ends with finish_reason "loop". `bench/runaway_proof.py`
-checks on every shipped completion that the cut never changes a task's outcome (docs/results.md).
+prefix of the full one. Such a completion ends with finish_reason "loop". `bench/runaway_proof.py
+--rule NAME` checks on every shipped run whether a rule's cut changes a task's outcome: never for
+loop-v1 (docs/results.md).
 """
 from __future__ import annotations
 
@@ -43,10 +44,11 @@ class Rule(NamedTuple):
         """(the block lengths, for each the run of characters equal to those a block before that
         marks a loop: k such characters in a row mean the last k + block characters repeat)."""
         blocks = np.arange(self.min_block, self.max_block + 1)
-        short = np.maximum((self.repeats - 1) * blocks, self.min_span - blocks)
-        return blocks, np.where(blocks <= self.long_block, short, (self.long_repeats - 1) * blocks)
+        repeats = np.where(blocks <= self.long_block, self.repeats, self.long_repeats)
+        return blocks, np.maximum((repeats - 1) * blocks, self.min_span - blocks)
 
 
+# loop-v1's constants (the default rule's)
 MIN_BLOCK = 8             # characters: a shorter block is ordinary text ("....", "==")
 MAX_BLOCK = 256           # characters: the longest repeated block looked for
 REPEATS = 3

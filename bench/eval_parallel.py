@@ -5,7 +5,8 @@
 (Hours of model time on 2 cores, so not part of `make bench`; it resumes where it stopped.)
 
 The sample: `--per-set` tasks of each set for every shipped model row (data/transcripts/<row>/), drawn
-with `--seed` so that tasks with a runaway completion (one that ran to its token cap) are as common in
+with `--seed` so that tasks with a runaway completion (one that ran to its token cap, or that the
+runaway stop cut) are as common in
 the sample as in the shipped runs: the runaway picks are spread over the cells by largest remainder
 of each cell's share, the rest drawn from the cell's other tasks. Each row's sample is then run twice
 with the real model, in this process, one core each (llama.cpp runs one thread here):

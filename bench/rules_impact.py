@@ -52,7 +52,8 @@ def row_impact(manifest: dict, transcript: Path, dataset: str, limit: int | None
                                  **({"stop_when_decided": cut, "decided_options": decide_with} if cut else {}))
     old_planner, new_planner = planner(old_options), planner(list(options))
     old_backend = reproduce.replay_backend(transcript, manifest["backend"])
-    new_backend = reproduce.replay_backend(transcript, {**manifest["backend"], "loop_stop": runaway.RULE})
+    new_backend = reproduce.replay_backend(transcript, {**manifest["backend"],
+                                                              "loop_stop": manifest["backend"].get("loop_stop") or runaway.RULE})
     tasks = datagen.load_tasks(dataset)[:settings.get("limit")][:limit]
     changed, missing, old_sr, new_sr, old_exe, new_exe, mismatched = [], [], 0, 0, 0, 0, 0
     for task in tasks:

@@ -68,7 +68,9 @@ def check_run(manifest: dict, transcript: Path, dataset: str, rule: str, rules_n
         except llm.TranscriptMissing:         # under other rules than the row's: a cut that now goes on
             counts["not_replayed"].append(task.task_id)
             continue
-        ends = [runaway.loop_end(o["text"] or "", rule) for o in full["outputs"]]
+        # a cut that removes nothing changes nothing (a row run with the stop on holds its rule's cuts)
+        ends = [end if (end := runaway.loop_end(o["text"] or "", rule)) != len(o["text"] or "") else None
+                for o in full["outputs"]]
         for output, end in zip(full["outputs"], ends):
             text = output["text"] or ""
             counts["chars"] += len(text)

@@ -598,3 +598,4 @@ def test_gemma_answers_do_not_depend_on_what_the_kv_cache_held_before():
         empty.append(backend.complete(r["prompt"], 24).text)
     assert in_turn == empty
     assert backend.identity()["repack"] is False
+    assert backend.identity()["loop_stop"] == GEMMA.loop_stop == "loop-v2"      # the model's own rule

@@ -49,17 +49,24 @@ def test_short_blocks_are_ordinary_text():
     assert loop_end("ab" * 1000) == MIN_SPAN          # a loop all the same, once it is long enough
 
 
+WORDS = ["grab ", "plate", "(id:1)", "\n", "x", LINE, "é", "put one "]
+
+
+@pytest.mark.parametrize("rule", sorted(runaway.RULES))
 @settings(max_examples=60, deadline=None, derandomize=True)
-@given(st.lists(st.sampled_from(["grab ", "plate", "(id:1)", "\n", "x", LINE, "é", "put one "]), max_size=160),
-       st.lists(st.integers(min_value=0, max_value=4000), max_size=12))
-def test_feeding_the_text_in_pieces_cuts_where_the_whole_text_is_cut(parts, splits):
-    text = "".join(parts)
-    watch, answers, start = runaway.LoopWatch(), [], 0
+@given(st.one_of(st.lists(st.sampled_from(WORDS), max_size=160).map("".join),
+                 # a long block (up to 1,100 characters) said 1 to 6 times, between two texts
+                 st.tuples(st.text(max_size=40), st.lists(st.sampled_from(WORDS), min_size=8, max_size=60),
+                           st.integers(min_value=1, max_value=6), st.text(max_size=40))
+                 .map(lambda t: t[0] + "".join(t[1])[:1100] * t[2] + t[3])),
+       st.lists(st.integers(min_value=0, max_value=8000), max_size=12))
+def test_feeding_the_text_in_pieces_cuts_where_the_whole_text_is_cut(rule, text, splits):
+    watch, answers, start = runaway.LoopWatch(rule), [], 0
     for at in sorted(set(min(s, len(text)) for s in splits)) + [len(text)]:
         answers.append(watch.feed(text[start:at]))
         start = at
     found = [a for a in answers if a is not None]
-    assert (found[0] if found else None) == loop_end(text)
+    assert (found[0] if found else None) == loop_end(text, rule)
 
 
 def test_what_the_demos_show_a_model_is_never_cut():
@@ -167,6 +174,10 @@ def test_a_v2_replay_answers_from_what_v1_recorded(tmp_path):
     assert (second.text, second.finish_reason) == (short[:loop_end(short, "loop-v2")], "loop")
     with pytest.raises(llm.TranscriptMissing):
         transcripts.ReplayBackend(store, identity={**full, "loop_stop": "loop-v9"}).complete("p1", 64)
+    v2_store = transcript_store(tmp_path / "v2", {**full, "loop_stop": "loop-v2"},
+                                [("p1", looped[:loop_end(looped, "loop-v2")], "loop", None)])
+    with pytest.raises(llm.TranscriptMissing):         # a v2 cut is too short for what v1 would write
+        transcripts.ReplayBackend(v2_store, identity=v1).complete("p1", 64)
 
 
 @needs_model
@@ -184,3 +195,16 @@ def test_the_batched_backend_stops_a_loop_where_one_call_at_a_time_does(pair):
     fields = lambda c: (c.text, c.tokens_in, c.tokens_out, c.finish_reason)
     assert [fields(c) for c in together] == [fields(c) for c in alone]
     assert all(c.finish_reason == "loop" and c.tokens_out < 300 for c in together)
+
+
+@needs_model
+@pytest.mark.parametrize("value", [0, "", ["loop-v1"], "loop-v9"])
+def test_a_backend_refuses_a_loop_stop_it_does_not_know(value):
+    with pytest.raises(llm.LLMError, match="give true, false or a runaway rule"):
+        llm.LlamaBackend("smollm2-135m", loop_stop=value)
+
+
+def test_every_registry_model_names_a_rule_of_the_kit():
+    assert {m.alias: m.loop_stop for m in fetch.MODELS.values()} == {"smollm2-135m": "loop-v1",
+                                                                      "gemma3-270m": "loop-v2"}
+    assert all(m.loop_stop in runaway.RULES for m in fetch.MODELS.values())

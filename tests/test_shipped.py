@@ -11,7 +11,6 @@ import datagen
 import evaluate
 import llm
 import reproduce
-import runaway
 
 FIRST = 3          # tasks replayed per shipped run: every run ships at least its first 25
 
@@ -54,6 +53,6 @@ def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
 
 def test_a_live_run_keeps_the_runaway_rule_of_the_rows_it_grows():
     """The N=3 rows of the default model were run under loop-v1: growing them keeps it, so that a
-    row never mixes two rules; a store no shipped row names gets today's rule."""
+    row never mixes two rules; a store no shipped row names gets its model's rule."""
     assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "smollm2-135m.jsonl.gz") == "loop-v1"
-    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "no-such-model.jsonl.gz") == runaway.RULE
+    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "no-such-model.jsonl.gz") is True
