@@ -30,7 +30,7 @@ from llm_http import HTTPBackend
 
 MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
 _INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
-_LOOP = "true, false or a runaway rule (" + ", ".join(sorted(runaway.RULES)) + ")"
+_LOOP = runaway.SETTING
 # Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
 # (llm_http.py) settings share these names; null passes where the backend's own default is null.
 SETTINGS = {
@@ -55,7 +55,7 @@ def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
         fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
         allowed = "a non-empty string"
     elif kind == _LOOP:
-        fits, allowed = isinstance(value, bool) or (isinstance(value, str) and value in runaway.RULES), _LOOP
+        fits, allowed = runaway.is_setting(value), _LOOP
     else:
         fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
             and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \

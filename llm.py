@@ -351,13 +351,13 @@ class LlamaBackend(Backend):
             "adapter_scale": float(adapter_scale) if adapter_path else None,
             "n_ctx": self.n_ctx, **self.sampling, "penalty_last_n": self.penalty_last_n, "seed": self.seed,
         }
-        self.repack = next((m.repack for m in fetch.MODELS.values() if m.sha256 == sha), True)
+        registered = next((m for m in fetch.MODELS.values() if m.sha256 == sha), None)
+        self.repack = registered.repack if registered else True
         if not self.repack:                # absent when on: llama.cpp's default, every shipped SmolLM2 run
             self._identity["repack"] = False
-        if not (isinstance(loop_stop, bool) or (isinstance(loop_stop, str) and loop_stop in runaway.RULES)):
-            raise LLMError(f"loop_stop {loop_stop!r}: give true, false or a runaway rule "
-                           f"({', '.join(sorted(runaway.RULES))})")
-        model_rule = next((m.loop_stop for m in fetch.MODELS.values() if m.sha256 == sha), runaway.RULE)
+        if not runaway.is_setting(loop_stop):
+            raise LLMError(f"loop_stop {loop_stop!r}: give {runaway.SETTING}")
+        model_rule = registered.loop_stop if registered else runaway.RULE
         self.loop_stop = model_rule if loop_stop is True else loop_stop or None
         if self.loop_stop:                 # absent when off: the identities recorded before it existed
             self._identity["loop_stop"] = self.loop_stop

@@ -29,6 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+
 class Rule(NamedTuple):
     """One version of the rule: a block of min_block..max_block characters must repeat `repeats`
     times in a row, spanning min_span characters at least; a block longer than long_block must
@@ -56,7 +57,14 @@ MIN_SPAN = 512            # characters: a model may stutter a phrase a few times
 # rule name -> its constants; a name is never reused for other constants
 RULES = {"loop-v1": Rule(MIN_BLOCK, MAX_BLOCK, REPEATS, MIN_SPAN, MAX_BLOCK, REPEATS),
          "loop-v2": Rule(MIN_BLOCK, 1024, REPEATS, MIN_SPAN, MAX_BLOCK, 5)}
-RULE = "loop-v1"          # the default: the rule every shipped row ran with
+RULE = "loop-v1"          # the default, and every shipped SmolLM2 row's
+# what the backends' `loop_stop` setting takes, for their messages (is_setting)
+SETTING = "true, false or a runaway rule (" + ", ".join(sorted(RULES)) + ")"
+
+
+def is_setting(value) -> bool:
+    """Whether `value` is a `loop_stop` setting: True or False, or the name of a rule in RULES."""
+    return isinstance(value, bool) or (isinstance(value, str) and value in RULES)
 
 
 def constants(rule: str) -> Rule:

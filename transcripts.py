@@ -299,9 +299,10 @@ def _lock(fd: int) -> None:
 def derive(record: Mapping, recut: Until | None, loop: str | None) -> dict | None:
     """A recorded completion as a live call with `recut` as its `until` (None: the recorded one)
     and with the runaway rule `loop` (a name of runaway.RULES) or without it (None) would have ended
-    it, or None where that call would have gone on past the recorded text. The call ends at the first of: the first newline where
-    `recut` holds (or, without `recut`, the recorded "decided" end), the rule's loop end (a decided
-    end wins a tie, as in a live stream), else where the record ended if it was the whole completion."""
+    it, or None where that call would have gone on past the recorded text. The call ends at the first
+    of: the first newline where `recut` holds (or, without `recut`, the recorded "decided" end), the
+    rule's loop end (a decided end wins a tie, as in a live stream), else where the record ended if it
+    was the whole completion."""
     text, reason = record["text"], record["finish_reason"]
     if recut is not None:
         cut = cut_when_decided(text, recut)
