@@ -1,10 +1,12 @@
 """The live path before and after issue 31, side by side on one fixed sample of every shipped row.
 
     .venv/bin/python bench/eval_parallel.py [--per-set 2] [--seed 0] [--parallel 4] [--rows NAME ...]
+                                            [--model smollm2-135m]
 
 (Hours of model time on 2 cores, so not part of `make bench`; it resumes where it stopped.)
 
-The sample: `--per-set` tasks of each set for every shipped model row (data/transcripts/<row>/), drawn
+The matrix is the shipped rows of `--model` (default: the kit's default model; another model's figures
+go to eval_parallel-<model>.json). The sample: `--per-set` tasks of each set for every such row, drawn
 with `--seed` so that tasks with a runaway completion (one that ran to its token cap, or that the
 runaway stop cut) are as common in
 the sample as in the shipped runs: the runaway picks are spread over the cells by largest remainder
@@ -21,7 +23,7 @@ core). Both passes must reach the same outcome on every task (success, executabi
 GCR); the figures say where they do not. Each row's two passes are cached in
 results/bench/eval_parallel/<row>.json as they finish, so a killed run resumes with the rows left.
 results/bench/eval_parallel.json gets, per row, the seconds per task before and after and their
-ratio, and for the whole matrix the hours projected on 2 cores (each cell's mean x its 100 tasks,
+ratio, and for the whole matrix the hours projected on 2 cores (each row's mean x its 400 tasks,
 two rows at a time) and `speedup`, the ratio of the projected totals.
 """
 from __future__ import annotations
@@ -38,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
+import fetch  # noqa: E402
 import reproduce  # noqa: E402
 from kit import DATASETS, RESULTS_DIR, write_atomic  # noqa: E402
 
@@ -47,11 +50,12 @@ OUTCOME = ("success", "executable", "failed_step", "error_type", "gcr")
 CORES = 2
 
 
-def shipped_rows() -> dict[str, dict[str, tuple[dict, Path]]]:
-    """row name -> set -> (manifest, transcript), for the rows that use a model."""
+def shipped_rows(model: str) -> dict[str, dict[str, tuple[dict, Path]]]:
+    """row name -> set -> (manifest, transcript), for the shipped rows of `model` (the matrix)."""
     rows: dict[str, dict] = {}
     for name, dataset, manifest, transcript in reproduce.shipped_runs():
-        rows.setdefault(name, {})[dataset] = (manifest, transcript)
+        if manifest["settings"].get("model") == model:
+            rows.setdefault(name, {})[dataset] = (manifest, transcript)
     return dict(sorted(rows.items()))
 
 
@@ -123,8 +127,9 @@ def summarize(rows: dict, done: dict, args) -> dict:
     per_row, before_h, after_h = {}, 0.0, 0.0
     for name, result in done.items():
         n = sum(len(ids) for ids in result["tasks"].values())
-        # projected model hours of the whole row: its 4 x 100 tasks at the sample's mean per task
-        tasks_in_row = sum(len(datagen.load_tasks(d)[: rows[name][d][0]["settings"].get("limit")]) for d in rows[name])
+        # projected model hours of the whole row (all its sets' tasks, shipped or not yet) at the
+        # sample's mean per task
+        tasks_in_row = sum(len(datagen.load_tasks(d)) for d in DATASETS)
         before = result["before"]["seconds"] / n * tasks_in_row / 3600
         after = result["after"]["seconds"] / n * tasks_in_row / 3600
         before_h, after_h = before_h + before, after_h + after
@@ -145,10 +150,13 @@ def main(argv=None) -> int:
     parser.add_argument("--per-set", type=int, default=2)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--parallel", type=int, default=4)
-    parser.add_argument("--rows", nargs="*", help="only these shipped rows (default: all)")
+    parser.add_argument("--rows", nargs="*", help="measure only these rows (the figures still take in every "
+                        "row already cached)")
+    parser.add_argument("--model", default=fetch.DEFAULT_MODEL, help="whose rows make the matrix")
     args = parser.parse_args(argv)
-    rows = shipped_rows()
-    sample_path = CACHE / f"sample-{args.per_set}-{args.seed}.json"
+    rows = shipped_rows(args.model)
+    suffix = "" if args.model == fetch.DEFAULT_MODEL else f"-{args.model}"
+    sample_path = CACHE / f"sample-{args.per_set}-{args.seed}{suffix}.json"
     if sample_path.is_file():
         sample = json.loads(sample_path.read_text())
     else:
@@ -156,11 +164,11 @@ def main(argv=None) -> int:
         write_atomic(sample_path, json.dumps(sample, indent=1, sort_keys=True) + "\n")
     done = {}
     for name in rows:
-        if args.rows and name not in args.rows:
-            continue
         cached = CACHE / f"{name}.json"
         if cached.is_file():
             done[name] = json.loads(cached.read_text())
+            continue
+        if args.rows and name not in args.rows:
             continue
         print(f"{name}: {sum(map(len, sample[name].values()))} tasks, before and after ...", file=sys.stderr)
         done[name] = measure_row(name, rows[name], sample[name], args.parallel)
@@ -168,7 +176,7 @@ def main(argv=None) -> int:
         print(f"  {done[name]['ratio']:.2f}x ({done[name]['before']['per_task']:.1f} -> "
               f"{done[name]['after']['per_task']:.1f} s per task)", file=sys.stderr)
     figures = summarize(rows, done, args)
-    write_atomic(OUT, json.dumps(figures, indent=2, sort_keys=True) + "\n")
+    write_atomic(OUT.with_name(f"eval_parallel{suffix}.json"), json.dumps(figures, indent=2, sort_keys=True) + "\n")
     print(json.dumps({k: figures[k] for k in ("rows_measured", "rows", "matrix_hours_on_2_cores", "speedup")}))
     return 0
 
