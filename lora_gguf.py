@@ -247,6 +247,7 @@ def write_adapter(path: str | os.PathLike, state: Mapping[str, np.ndarray], *, a
         writer.write_kv_data_to_file()
         writer.write_tensors_to_file()
         writer.close()
+        os.chmod(tmp, 0o644)            # as kit.write_atomic: mkstemp's file is private, an adapter is shared data
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -123,6 +123,13 @@ def test_export_is_deterministic(tmp_path):
     assert first.read_bytes() == second.read_bytes()
 
 
+def test_an_exported_adapter_is_shared_data_like_the_kits_other_files_not_private(tmp_path):
+    import lora_gguf
+
+    path = lora_gguf.write_adapter(tmp_path / "a.gguf", small_state(), alpha=4, shape=lora_gguf.LlamaShape(2, 2, 1))
+    assert oct(path.stat().st_mode & 0o777) == "0o644"
+
+
 @pytest.mark.parametrize("break_state, message", [
     (lambda s: s.pop("base_model.model.model.layers.1.mlp.up_proj.lora_B.weight"), "lacks its lora_B"),
     (lambda s: s.__setitem__("base_model.model.model.layers.0.mlp.up_proj.lora_A.weight",
