@@ -29,6 +29,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 
 import backends
 import datagen
+import fetch
 import llm
 import mldt
 import plugins
@@ -581,7 +582,7 @@ def prompt_order(tasks: Sequence, planner, backend) -> Callable[[Any], Any]:
 
 # ----------------------------------------------------------------------------- opening the parts
 
-DEFAULT_MODEL = "smollm2-135m"
+DEFAULT_MODEL = fetch.DEFAULT_MODEL
 
 
 def run_name(method: str, model: str | None, adapter: str | None, demos: int, grammar: bool,
