@@ -125,11 +125,11 @@ def measure_row(name: str, sets: dict, chosen: dict[str, list[str]], parallel: i
 
 def summarize(rows: dict, done: dict, args) -> dict:
     per_row, before_h, after_h = {}, 0.0, 0.0
+    # projected model hours of a whole row (all its sets' tasks, shipped or not yet) at its sample's
+    # mean per task
+    tasks_in_row = sum(len(datagen.load_tasks(d)) for d in DATASETS)
     for name, result in done.items():
         n = sum(len(ids) for ids in result["tasks"].values())
-        # projected model hours of the whole row (all its sets' tasks, shipped or not yet) at the
-        # sample's mean per task
-        tasks_in_row = sum(len(datagen.load_tasks(d)) for d in DATASETS)
         before = result["before"]["seconds"] / n * tasks_in_row / 3600
         after = result["after"]["seconds"] / n * tasks_in_row / 3600
         before_h, after_h = before_h + before, after_h + after
