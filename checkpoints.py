@@ -90,10 +90,20 @@ def latest_checkpoint(work_dir: Path) -> Checkpoint | None:
     if not steps:
         return None
     folder = _checkpoint_dir(work_dir, steps[-1])
-    counts = json.loads((folder / "state.json").read_text(encoding="utf-8"))
-    saved = torch.load(folder / "optimizer.pt", weights_only=False)
-    return Checkpoint(counts["step"], counts["tokens"], counts["seconds"],
-                      load_file(str(folder / "adapter.safetensors")), saved["optimizer"], saved["rng"])
+    try:
+        counts = json.loads((folder / "state.json").read_text(encoding="utf-8"))
+        # weights_only: tensors and plain containers only, so a checkpoint copied in from elsewhere
+        # (another machine, a commit) cannot run code when it is loaded
+        saved = torch.load(folder / "optimizer.pt", weights_only=True)
+        return Checkpoint(counts["step"], counts["tokens"], counts["seconds"],
+                          load_file(str(folder / "adapter.safetensors")), saved["optimizer"], saved["rng"])
+    except Exception as err:            # json, pickle, safetensors and torch each raise their own
+        import pickle
+        why = ("it holds objects other than tensors and plain data, and loading them could run code"
+               if isinstance(err, pickle.UnpicklingError) else
+               f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:160]}")
+        raise TuneError(f"checkpoint {folder} cannot be read ({why}); delete that folder to resume from "
+                        "the one before it, or start over with --fresh") from err
 
 
 def _log_lines(path: Path):

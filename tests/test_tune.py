@@ -365,6 +365,26 @@ def test_checkpoints_round_trip_keep_the_last_ones_and_ignore_a_half_written_fol
     assert torch.equal(saved.rng, states[3]) and not torch.equal(saved.rng, states[2])
 
 
+def test_a_checkpoint_that_would_run_code_or_is_cut_short_is_refused_with_a_clear_error(tmp_path):
+    torch = pytest.importorskip("torch")
+    pytest.importorskip("safetensors")
+    checkpoints.save_checkpoint(tmp_path, checkpoints.Checkpoint(
+        1, 100, 1.0, {"a": torch.zeros(2)}, {"state": {}, "param_groups": []}, torch.get_rng_state()), keep=2)
+    optimizer = tmp_path / "checkpoints" / "step-000001" / "optimizer.pt"
+    ran = tmp_path / "ran"
+
+    class Hostile:                       # unpickling it would create `ran`
+        def __reduce__(self):
+            return (Path.touch, (ran,))
+    torch.save({"optimizer": Hostile(), "rng": torch.get_rng_state()}, optimizer)
+    with pytest.raises(checkpoints.TuneError, match="step-000001 cannot be read.*--fresh"):
+        checkpoints.latest_checkpoint(tmp_path)
+    assert not ran.exists()
+    optimizer.write_bytes(b"PK\x03\x04 cut short")
+    with pytest.raises(checkpoints.TuneError, match="cannot be read"):
+        checkpoints.latest_checkpoint(tmp_path)
+
+
 def test_a_resume_may_change_how_often_it_checkpoints_but_not_the_training(tmp_path):
     import dataclasses
     identity = lambda **change: {"config": dataclasses.asdict(tune.TrainConfig(**change)), "examples": 3,
