@@ -11,6 +11,7 @@ the LoRA tensors come in and go out as a {name: tensor} dict.
 from __future__ import annotations
 
 import json
+import pickle
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -98,10 +99,9 @@ def latest_checkpoint(work_dir: Path) -> Checkpoint | None:
         return Checkpoint(counts["step"], counts["tokens"], counts["seconds"],
                           load_file(str(folder / "adapter.safetensors")), saved["optimizer"], saved["rng"])
     except Exception as err:            # json, pickle, safetensors and torch each raise their own
-        import pickle
+        first_line = str(err).partition("\n")[0][:160]
         why = ("it holds objects other than tensors and plain data, and loading them could run code"
-               if isinstance(err, pickle.UnpicklingError) else
-               f"{type(err).__name__}: {(str(err).splitlines() or [''])[0][:160]}")
+               if isinstance(err, pickle.UnpicklingError) else f"{type(err).__name__}: {first_line}")
         raise TuneError(f"checkpoint {folder} cannot be read ({why}); delete that folder to resume from "
                         "the one before it, or start over with --fresh") from err
 
