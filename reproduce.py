@@ -241,8 +241,11 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
     return totals
 
 
-# The other models' spot check, where the model file is here and rows of it ship: entries as spot_plan's.
-OTHER_SPOT_PLANS = {"gemma3-270m": (("mldt", 3, None, ("indistribution",), 1),)}
+# The other models' spot check, where the model file is here and rows of it ship: entries as spot_plan's
+# (an entry whose row does not ship is skipped).
+OTHER_SPOT_PLANS = {"gemma3-270m": (("mldt", 3, None, ("indistribution",), 1),
+                                    ("mldt", 0, str(ADAPTERS_DIR / "gemma3-270m-mldt.gguf"), ("indistribution",),
+                                     SPOT_CALLS))}
 
 
 def spot_check_models(tasks_per_dataset: int = 1, calls_per_task: int | None = None,
@@ -287,9 +290,10 @@ def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters:
 
 def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_MODEL,
              out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
-             backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR, parallel: int = 1) -> list[Path]:
-    """Run the live plan (resumable): entries (method, demos) or (method, demos, adapter); the default
-    is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the transcript store of its
+             backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR, parallel: int = 1,
+             datasets: Sequence[str] = DATASETS) -> list[Path]:
+    """Run the live plan (resumable) on `datasets`: entries (method, demos) or (method, demos,
+    adapter); the default is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the transcript store of its
     model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
     grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
     where it stopped). `backend` stands in for every model (tests); by default each model and
@@ -310,7 +314,7 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
                                                               settings={"loop_stop": rule})
                 stores[adapter] = recording_backend(live_backend, store)
             live = stores[adapter]
-        for dataset in DATASETS:
+        for dataset in datasets:
             run_dir = out_root / name / dataset
             evaluate.evaluate_dataset(dataset, method, live, run_dir, demos=demos, limit=limit, model=model,
                                       adapter=adapter, progress=progress, load=load,
@@ -466,6 +470,9 @@ def register(subparsers) -> None:
     p.add_argument("--parallel", type=int, default=1, metavar="K",
                    help="with --live: plan K tasks at once, their model calls decoded together in one "
                         "batch (the same records as K=1)")
+    p.add_argument("--datasets", nargs="+", choices=DATASETS, default=None,
+                   help="with --live: only these test sets (default all four); two runs of one row on "
+                        "different sets may run at once, in one checkout: they share its store")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts "
                    "(with --live or alone; both first retire the runs of adapters retrained since)")
     p.add_argument("--no-report", action="store_true",
@@ -504,6 +511,8 @@ def cmd_reproduce(args) -> int:
     try:
         if args.no_report and not args.live:
             raise RunError("--no-report goes with --live (the other commands exist to build the report)")
+        if args.datasets and not args.live:
+            raise RunError("--datasets goes with --live (the rebuild replays every shipped set)")
         if args.parallel < 1:
             raise RunError(f"--parallel {args.parallel}: give a whole number of tasks >= 1")
         plan = live_plan(args.rows, args.methods, model=args.model) if args.live else None
@@ -515,7 +524,9 @@ def cmd_reproduce(args) -> int:
             print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             return 0
         if args.live:
-            dirs, check = live_run(plan, model=args.model, limit=args.limit, parallel=args.parallel), None
+            dirs = live_run(plan, model=args.model, limit=args.limit, parallel=args.parallel,
+                            datasets=[d for d in DATASETS if d in (args.datasets or DATASETS)])
+            check = None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")
             if args.no_report:

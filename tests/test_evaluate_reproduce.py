@@ -312,7 +312,8 @@ def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
     calls, plan = [], (("react", 3), ("react", 0, "adapters/smollm2-135m-react.gguf"))
     monkeypatch.setattr(reproduce, "retire_stale", lambda only: calls.append(("retire", only)) or [])
     monkeypatch.setattr(reproduce, "live_run",
-                        lambda plan, model, limit, parallel: calls.append(("live", plan, model, limit, parallel)) or [])
+                        lambda plan, model, limit, parallel, datasets: calls.append(
+                            ("live", plan, model, limit, parallel, datasets)) or [])
     monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
     monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods, model: plan)
     import report
@@ -320,7 +321,28 @@ def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
     assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2",
                            "--parallel", "3"]) == 0
     # only the adapters of the rows it runs are checked for a retraining
-    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]), ("live", plan, "smollm2-135m", 2, 3), "ship"]
+    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]),
+                     ("live", plan, "smollm2-135m", 2, 3, list(reproduce.DATASETS)), "ship"]
     assert "report not rebuilt" in capsys.readouterr().out
     assert reproduce.main(["--no-report"]) == 2
     assert "--no-report goes with --live" in capsys.readouterr().err
+    # --datasets picks sets, in the plan's order whatever the order given
+    assert reproduce.main(["--live", "--no-report", "--datasets", "longtasks", "novelscenes"]) == 0
+    assert calls[-1][-1] == ["novelscenes", "longtasks"]
+    assert reproduce.main(["--datasets", "longtasks"]) == 2
+    assert "--datasets goes with --live" in capsys.readouterr().err
+
+
+def test_two_live_runs_of_one_row_on_other_sets_share_its_store_and_ship_as_one(tmp_path):
+    live = reference_backend(load("indistribution") + load("longtasks"), broken={"t001"})
+    run = lambda datasets: reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live,
+                                              load=load, progress=False, transcripts=tmp_path / "transcripts",
+                                              datasets=datasets)
+    assert [d.name for d in run(["longtasks"])] == ["longtasks"]
+    assert not (tmp_path / "live" / "embodied-smollm2-135m-n0" / "indistribution").exists()
+    run(["indistribution"])
+    made = len(live.calls)
+    run(reproduce.DATASETS)            # the whole row afterwards: every call is answered from the store
+    assert len(live.calls) == made == len(set(live.calls))
+    shipped = sorted(p.name for p in reproduce.ship(tmp_path / "live", tmp_path / "transcripts"))
+    assert shipped == ["indistribution.manifest.json", "longtasks.manifest.json"]

@@ -9,7 +9,9 @@ import pytest
 
 import datagen
 import evaluate
+import fetch
 import llm
+import lora_gguf
 import reproduce
 
 FIRST = 3          # tasks replayed per shipped run: every run ships at least its first 25
@@ -49,6 +51,23 @@ def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
                                                             for p in manifests}
     for name, backend in tuned:
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / backend["adapter"]) == backend["adapter_sha256"], name
+
+
+def test_a_shipped_adapter_of_a_model_under_its_own_terms_carries_their_notice_and_text():
+    """Gemma's Terms (section 3.1) ask that a distributed derivative carry their notice and a copy of
+    them: the manifest and the GGUF name licence and notice, and adapters/ holds the Terms' text."""
+    for path in sorted(reproduce.ADAPTERS_DIR.glob("*.json")):
+        manifest = json.loads(path.read_text(encoding="utf-8"))
+        entry = fetch.registered(manifest["base_model"])
+        if entry is None or not entry.notice:
+            assert "notice" not in manifest, path
+            continue
+        assert (manifest["licence"], manifest["notice"]) == (entry.licence, entry.notice), path
+        metadata = lora_gguf.read_scalars(reproduce.ADAPTERS_DIR / manifest["adapter"])
+        assert metadata["mldt.notice"] == entry.notice, path
+        terms = reproduce.ADAPTERS_DIR / entry.terms.filename
+        assert llm.file_sha256(terms) == entry.terms.sha256, path
+        assert (reproduce.ADAPTERS_DIR / "NOTICE").read_text(encoding="utf-8").count(entry.notice) == 1
 
 
 def test_a_live_run_keeps_the_runaway_rule_of_the_rows_it_grows():
