@@ -293,10 +293,10 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
              backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR, parallel: int = 1,
              datasets: Sequence[str] = DATASETS) -> list[Path]:
     """Run the live plan (resumable) on `datasets`: entries (method, demos) or (method, demos,
-    adapter); the default is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the transcript store of its
-    model and adapter in `transcripts` (the shipped folder itself: the store is committed as it
-    grows, so a run resumed on a fresh clone answers every call made before from it and goes on live
-    where it stopped). `backend` stands in for every model (tests); by default each model and
+    adapter); the default is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the
+    transcript store of its model and adapter in `transcripts` (the shipped folder itself: the store
+    is committed as it grows, so a run resumed on a fresh clone answers every call made before from
+    it and goes on live where it stopped). `backend` stands in for every model (tests); by default each model and
     adapter is opened once, with the runaway rule of the rows shipped from its store
     (store_loop_rule). `parallel`: tasks planned at once, their calls decoded together (evaluate.run;
     the same records and transcript entries as one at a time)."""
