@@ -15,6 +15,13 @@ past the shared prefix and prefills the rest, exactly as it does for the previou
 The restored cells hold the same values at the same positions as a cold prefill's (a token's K and
 V depend only on the tokens before it), so the greedy completions are the same:
 bench/prefix_reuse.py compares them byte for byte (IDENTICAL) and tests/test_llm_prefix.py pins it.
+
+Not so for a model with sliding-window attention (Gemma 3: `llama_model_n_swa`, 512 tokens) once a
+state holds more tokens than the window: restoring it gave another answer than a fresh context's
+(tests/test_llm_prefix.py reproduces it; so did at least 7 of 1,460 calls of a fine-tuned Gemma
+run, each then generating runaway text). Such a model keeps only saved states that fit in its
+window (`PrefixCache.window`); the live context's own cells, reused by `Llama.generate`, answer as a
+fresh context does.
 """
 from __future__ import annotations
 
@@ -43,11 +50,13 @@ def shared_prefix(a: np.ndarray, b: np.ndarray) -> int:
 
 class PrefixCache:
     """Saved KV states of `llama`'s sequence 0, keyed by the tokens they hold, at most `megabytes` MB
-    of them (least recently used dropped first)."""
+    of them (least recently used dropped first), each holding fewer tokens than `window` (default:
+    the model's attention window, none for full attention)."""
 
-    def __init__(self, llama, megabytes: int):
+    def __init__(self, llama, megabytes: int, window: int | None = None):
         import llama_cpp
         self._c, self.llama, self.capacity = llama_cpp, llama, int(megabytes) * 2**20
+        self.window = llama_cpp.llama_model_n_swa(llama._model.model) if window is None else window
         self.saved: OrderedDict[bytes, tuple[np.ndarray, ctypes.Array]] = OrderedDict()
         self.restores = self.restored_tokens = 0          # counted for bench/prefix_reuse.py
 
@@ -76,13 +85,14 @@ class PrefixCache:
         return best_shared
 
     def save(self) -> None:
-        """Save the context's cells (the tokens now in it), dropping saved states they extend."""
+        """Save the context's cells (the tokens now in it), dropping saved states they extend; not
+        when they are as many as the window or more (their restore would lose the cells before it)."""
         llama = self.llama
         held = llama._input_ids.copy()
         size = self._c.llama_state_seq_get_size(llama._ctx.ctx, 0)
-        if len(held) == 0 or size > self.capacity or \
+        if len(held) == 0 or size > self.capacity or 0 < self.window <= len(held) or \
                 any(shared_prefix(old, held) == len(held) for old, _ in self.saved.values()):
-            return                     # nothing to keep, too big, or a saved state holds these tokens already
+            return                     # nothing to keep, too big, past the window, or held already
         data = (ctypes.c_uint8 * size)()
         if self._c.llama_state_seq_get_data(llama._ctx.ctx, data, size, 0) != size:
             return

@@ -1,10 +1,14 @@
 """Prefix reuse beyond consecutive calls (llm_prefix.py, the `prefix_cache=MB` setting): with the real
 model, prompts sharing a long prefix asked in non-consecutive order give with saved states restored
 what they give without, byte for byte (so the identity stays the same); the MB budget bounds what
-is kept; the batched decoder leaves the saved states alone; bad values are messages."""
+is kept; a sliding-window model keeps only states that fit its window; the batched decoder leaves
+the saved states alone; bad values are messages."""
 from __future__ import annotations
 
+import gzip
+import json
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -81,6 +85,53 @@ def test_a_state_over_the_budget_is_not_kept(plain):
     assert answers(small, CALLS[:3]) == plain[0][:3]
     assert small._prefix.restores == 0
     assert len(small._prefix.saved) == 1 and 0 < small._prefix.size() <= 2 * 2**20
+
+
+@needs_model
+def test_a_state_holding_the_window_or_more_is_not_kept(plain):
+    full = llm.LlamaBackend(fetch.DEFAULT_MODEL, threads=1, prefix_cache=64)
+    assert full._prefix.window == 0                      # SmolLM2 attends to the whole context
+    header = len(full.tokenize(HEADER))
+    full._prefix.window = header                         # as if it attended within the header's length
+    assert answers(full) == plain[0]
+    assert full._prefix.restores == 1                    # the 4th call, from the 2nd's state; no header state kept
+    assert full._prefix.saved and all(len(held) < header for held, _ in full._prefix.saved.values())
+
+
+GEMMA = fetch.MODELS["gemma3-270m"]
+SHIPPED = Path(__file__).resolve().parents[1] / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
+
+
+@pytest.mark.skipif(fetch.verify(GEMMA) is not None, reason="Gemma 3 270M absent: `make model MODEL=gemma3-270m`")
+def test_a_sliding_window_model_restores_only_states_that_fit_its_window():
+    """Gemma 3 attends within 512 tokens in most layers. A saved state of about 600 tokens, restored
+    for a prompt sharing only its first few dozen, answered otherwise than a fresh context (with the
+    window check off, this fails on the first pair; so did at least 7 calls of a fine-tuned run of
+    1,460). So such states are not kept; a state within the window still serves, and answers as a
+    fresh context does."""
+    import llama_cpp
+    lines = (json.loads(line) for line in gzip.open(SHIPPED, "rt", encoding="utf-8"))
+    prompts = [r["prompt"] for r in lines if r.get("type") == "completion" and r["prompt"].startswith("from action")][:12]
+    backend = llm.LlamaBackend("gemma3-270m", threads=1, n_ctx=2048, prefix_cache=64)
+    llama, cache = backend.llama, backend._prefix
+    assert cache.window == 512
+
+    def fresh(prompt: str) -> str:
+        llama.reset()
+        llama_cpp.llama_memory_clear(llama_cpp.llama_get_memory(llama.ctx), True)
+        cache.saved.clear()
+        return backend.complete(prompt, 40).text
+
+    for first, then in [(1, 2), (3, 5), (6, 7)]:         # action-level prompts, sharing their header
+        expected = fresh(prompts[then])
+        long, short = prompts[first] + "".join(prompts), prompts[first] + "\n"
+        for earlier, restored in [(long, 0), (short, 1)]:
+            fresh(earlier)
+            llama.reset()                                # the live context shares nothing: only a saved state could
+            before = cache.restores
+            assert backend.complete(prompts[then], 40).text == expected
+            assert cache.restores - before == restored
+            assert (len(backend.tokenize(earlier)) >= cache.window) == (restored == 0)
 
 
 @needs_model
