@@ -19,9 +19,9 @@ bench/prefix_reuse.py compares them byte for byte (IDENTICAL) and tests/test_llm
 Not so for a model with sliding-window attention (Gemma 3: `llama_model_n_swa`, 512 tokens) once a
 state holds more tokens than the window: restoring it gave another answer than a fresh context's
 (tests/test_llm_prefix.py reproduces it; so did at least 7 of 1,460 calls of a fine-tuned Gemma
-run, each then generating runaway text). Such a model keeps only saved states that fit in its
-window (`PrefixCache.window`); the live context's own cells, reused by `Llama.generate`, answer as a
-fresh context does.
+run, 6 of them then running into runaway text). Such a model keeps only saved states that fit in
+its window (`PrefixCache.window`); the live context's own cells, reused by `Llama.generate`, answer
+as a fresh context does.
 """
 from __future__ import annotations
 

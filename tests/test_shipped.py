@@ -47,10 +47,9 @@ def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
         manifest = json.loads(path.read_text(encoding="utf-8"))
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / manifest["adapter"]) == manifest["adapter_sha256"], path
     tuned = [(name, m["backend"]) for name, _, m, _ in reproduce.shipped_runs() if m["backend"].get("adapter")]
-    # every fine-tuned run names a shipped adapter (an adapter may ship before its rows: Gemma's MLDT)
-    assert {backend["adapter"] for _, backend in tuned} <= {json.loads(p.read_text(encoding="utf-8"))["adapter"]
+    # every fine-tuned run names a shipped adapter, and every shipped adapter has runs
+    assert {backend["adapter"] for _, backend in tuned} == {json.loads(p.read_text(encoding="utf-8"))["adapter"]
                                                             for p in manifests}
-    assert len({backend["adapter"] for _, backend in tuned}) >= 5
     for name, backend in tuned:
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / backend["adapter"]) == backend["adapter_sha256"], name
 
