@@ -50,13 +50,13 @@ def shared_prefix(a: np.ndarray, b: np.ndarray) -> int:
 
 class PrefixCache:
     """Saved KV states of `llama`'s sequence 0, keyed by the tokens they hold, at most `megabytes` MB
-    of them (least recently used dropped first), each holding fewer tokens than `window` (default:
-    the model's attention window, none for full attention)."""
+    of them (least recently used dropped first), each holding fewer tokens than `window`, the
+    model's attention window (0 for full attention: no bound)."""
 
-    def __init__(self, llama, megabytes: int, window: int | None = None):
+    def __init__(self, llama, megabytes: int):
         import llama_cpp
         self._c, self.llama, self.capacity = llama_cpp, llama, int(megabytes) * 2**20
-        self.window = llama_cpp.llama_model_n_swa(llama._model.model) if window is None else window
+        self.window = llama_cpp.llama_model_n_swa(llama._model.model)
         self.saved: OrderedDict[bytes, tuple[np.ndarray, ctypes.Array]] = OrderedDict()
         self.restores = self.restored_tokens = 0          # counted for bench/prefix_reuse.py
 
@@ -89,10 +89,11 @@ class PrefixCache:
         when they are as many as the window or more (their restore would lose the cells before it)."""
         llama = self.llama
         held = llama._input_ids.copy()
+        if len(held) == 0 or 0 < self.window <= len(held):
+            return                     # nothing to keep, or past the window (before sizing: a dry-run write)
         size = self._c.llama_state_seq_get_size(llama._ctx.ctx, 0)
-        if len(held) == 0 or size > self.capacity or 0 < self.window <= len(held) or \
-                any(shared_prefix(old, held) == len(held) for old, _ in self.saved.values()):
-            return                     # nothing to keep, too big, past the window, or held already
+        if size > self.capacity or any(shared_prefix(old, held) == len(held) for old, _ in self.saved.values()):
+            return                     # too big, or a saved state holds these tokens already
         data = (ctypes.c_uint8 * size)()
         if self._c.llama_state_seq_get_data(llama._ctx.ctx, data, size, 0) != size:
             return
