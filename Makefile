@@ -46,7 +46,7 @@ test: install default-model peers
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 reproduce: install default-model
-	$(PY) -m cli reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),)
+	$(PY) -m cli reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),) $(if $(SHARD),--shard $(SHARD),)
 
 # Regenerate data/ (scenes, tasks, manifest) byte for byte from the generator's seeds, then the
 # demo pools that are rendered from the training split.

@@ -24,7 +24,7 @@ import fetch
 import runaway
 from grammar import GrammarError
 from llm import Backend, LlamaBackend, LLMError
-from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
+from transcripts import RecordingBackend, ReplayBackend, TranscriptStore, merge_stores
 from llm_batch import BatchedLlamaBackend
 from llm_http import HTTPBackend
 
@@ -43,6 +43,7 @@ SETTINGS = {
     "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
     "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
     "loop_stop": (_LOOP, None, None), "parallel": (_INT, 1, 256), "prefix_cache": (_INT, 0, 1048576),
+    "dialect": (_TEXT, None, None), "adapter_sha256": (_TEXT, None, None),
 }
 
 
@@ -166,6 +167,11 @@ def _cmd_complete(args) -> int:
 
 
 def _cmd_transcripts(args) -> int:
+    if args.file == "merge":
+        return _cmd_merge(args.more)
+    if args.more:
+        print("error: give one transcript file, or `mldt transcripts merge OUT IN...`", file=sys.stderr)
+        return 2
     if not Path(args.file).is_file():   # TranscriptStore would read a missing file as an empty store
         print(f"error: {args.file}: no such transcript file; the shipped stores are "
               f"data/transcripts/*.jsonl.gz", file=sys.stderr)
@@ -184,6 +190,20 @@ def _cmd_transcripts(args) -> int:
     return 0
 
 
+def _cmd_merge(paths: Sequence[str]) -> int:
+    """`mldt transcripts merge OUT IN...`: the stores of many machines joined into one."""
+    if len(paths) < 2:
+        print("error: give the new store and the stores to join: mldt transcripts merge OUT IN...", file=sys.stderr)
+        return 2
+    try:
+        merged = merge_stores(paths[0], paths[1:])
+    except (LLMError, OSError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2
+    print(f"{paths[0]}: {len(merged)} completions, {len(merged.identities())} backend(s), from {len(paths) - 1} stores")
+    return 0
+
+
 def register(subparsers) -> None:
     complete = subparsers.add_parser("complete", help="one completion from a backend (model, URL or replay)")
     complete.add_argument("prompt", help="the prompt text, or - to read it from stdin")
@@ -194,6 +214,8 @@ def register(subparsers) -> None:
     complete.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                           help="a backend setting, e.g. repeat_penalty=1.1, record=t.jsonl.gz, live=smollm2-135m")
     complete.set_defaults(run=_cmd_complete)
-    transcripts = subparsers.add_parser("transcripts", help="summarise a transcript file")
-    transcripts.add_argument("file")
+    transcripts = subparsers.add_parser("transcripts", help="summarise a transcript file, or join several "
+                                        "(`mldt transcripts merge OUT IN...`)")
+    transcripts.add_argument("file", help="a transcript file, or `merge`")
+    transcripts.add_argument("more", nargs="*", help="with merge: OUT, then the stores to join")
     transcripts.set_defaults(run=_cmd_transcripts)

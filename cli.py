@@ -12,7 +12,7 @@ import os
 import select
 import sys
 
-COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "eval_cli", "shards", "reproduce", "corpus", "tune", "grade"]
+COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "eval_cli", "shards", "reproduce", "corpus", "tune", "course", "tracing"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,6 +38,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args.run(args) or 0)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: mldt {args.command} stopped; what it finished is kept (a run resumes "
+              "when the same command is given again)", file=sys.stderr)
+        return 128 + 2              # SIGINT's number, as a shell reports a command stopped by Ctrl-C
     except BrokenPipeError:
         if not _stdout_reader_gone():
             raise                   # a socket or a child's pipe broke: a real error, keep the traceback

@@ -18,8 +18,11 @@ The metrics of records are in metrics.py; the `mldt eval` command is in eval_cli
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
+import re
+import shutil
 import subprocess
 import sys
 import time
@@ -39,14 +42,17 @@ from kit import RESULTS_DIR, ROOT, sha256_text, write_atomic
 from llm import PromptTooLong
 
 RUNS_DIR = RESULTS_DIR / "runs"
-RECORD_SCHEMA = 1
+RECORD_SCHEMA = 2          # 2: records gain `detail` (schema-1 records, without it, still read)
 MANIFEST = "manifest.json"
 RECORDS = "records.jsonl"
-# Manifest keys that may change between a run and its resumption (dotted paths).
-VOLATILE = frozenset({"created", "git_commit", "settings.limit"})
+# Manifest keys that may change between a run and its resumption (dotted paths). `schema`: each
+# record carries its own, and schema 2 only added `detail`, so a schema-1 run resumes.
+VOLATILE = frozenset({"created", "git_commit", "settings.limit", "schema"})
 # Fields of a record that differ between identical runs.
 NON_DETERMINISTIC = ("seconds", "llm_seconds", "exec_seconds", "kit_seconds")
 PROMPT_TOO_LONG = "prompt_too_long"
+# Error types of tasks whose planner gave no plan to execute (a plugin's fault, or a prompt too long).
+PLANNER_FAULTS = (plugins.PLANNER_ERROR, plugins.TIMEOUT, PROMPT_TOO_LONG)
 
 
 class RunError(Exception):
@@ -187,10 +193,16 @@ def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
     if path.exists():
         old = read_manifest(path, "move the run directory away or choose another --run")
         diff = manifest_differences(old, manifest)
+        if diff and old["backend"].get("kind") == "openai-http" and "top_k" not in old["backend"]:
+            raise RunError(f"run directory {run_dir} was made by an older kit's HTTP backend, which left some "
+                           "sampling settings to the server's defaults (llama-cpp-python's repeat_penalty 1.1), "
+                           "so its answers are not this kit's; it cannot be resumed: start it over with --fresh "
+                           "or choose another --run directory (docs/serving.md)")
         if diff:
             raise RunError(f"run directory {run_dir} was made with different settings:\n  "
                            + "\n  ".join(diff)
-                           + "\nresume it with its own settings, or choose another --run directory")
+                           + "\nresume it with its own settings, start it over with --fresh, or choose "
+                             "another --run directory")
         limit = grown_limit(old["settings"].get("limit"), manifest["settings"].get("limit"))
         if limit != old["settings"].get("limit"):     # the manifest says how far the run reaches
             old = {**old, "settings": {**old["settings"], "limit": limit}}
@@ -204,6 +216,20 @@ def open_run_dir(run_dir: str | os.PathLike, manifest: dict) -> dict:
 
 
 # ----------------------------------------------------------------------------- records
+
+def start_over(run_dir: str | os.PathLike) -> None:
+    """Remove a run directory so that a run starts over (`mldt eval --fresh`). Only a directory whose
+    manifest.json is a kit manifest is removed; an empty or missing one is left as it is."""
+    run_dir = Path(run_dir)
+    if not run_dir.exists() or (run_dir.is_dir() and not any(run_dir.iterdir())):
+        return
+    if not (run_dir / MANIFEST).is_file():
+        raise RunError(f"--fresh: {run_dir} holds no {MANIFEST}, so it is not a kit run directory and is left "
+                       f"alone; choose another --run directory")
+    with exclusive(run_dir):         # never under a run that is still writing
+        read_manifest(run_dir / MANIFEST, "--fresh removes only kit run directories: move it away by hand")
+        shutil.rmtree(run_dir)
+
 
 def read_records(path: str | os.PathLike, repair: bool = False) -> list[dict]:
     """The records of a records.jsonl. A torn last line (no newline, or not JSON) is dropped with a
@@ -305,38 +331,62 @@ def run_task(task, planner, backend, rules: str = "mldt", options: Iterable[str]
     the task is recorded as not executable (PROMPT_TOO_LONG)."""
     started = time.perf_counter()
     meter = _Meter(backend)              # counts the calls even when planning fails part-way
-    too_long = None
+    too_long = fault = None
     try:
         result = planner.plan(task, meter if backend is not None else None)
     except sim.OracleError as err:       # the oracle's own plan: valid task data always has one
         raise RunError(f"task {task.task_id} ({task.dataset}): no plan reaches its goal ({err}); the task "
                        f"data is faulty: regenerate or fix it") from None
     except PromptTooLong as err:
-        too_long = err
-        result = mldt.PlanResult(plan=[], calls=meter.calls, tokens_in=meter.tokens_in,
-                                 tokens_out=meter.tokens_out, seconds=meter.seconds)
+        too_long, result = err, mldt.PlanResult(plan=[])
+    except plugins.PlannerFault as err:  # only a plugin raises it: its fault ends this task alone
+        fault, result = err, mldt.PlanResult(plan=[])
+    if too_long or fault or isinstance(planner, plugins.PluginPlanner):   # the kit's own count, not a claim
+        result = dataclasses.replace(result, calls=meter.calls, tokens_in=meter.tokens_in,
+                                     tokens_out=meter.tokens_out, seconds=meter.seconds)
     exec_started = time.perf_counter()
     options = sorted(sim.DEFAULT_OPTIONS[rules] if options is None else options)
-    execution = sim.execute(task.scene, list(result.plan), task.goal, rules=rules, options=options)
+    failure = None if too_long is None and fault is None else \
+        (PROMPT_TOO_LONG, str(too_long)) if too_long is not None else (fault.error_type, fault.message)
     record: dict[str, Any] = {
         "dataset": task.dataset, "task_id": task.task_id, "min_steps": task.min_steps,
         "task_sha256": task_sha256(task), "rules": rules, "rule_options": options,
         "plan": list(result.plan), "outputs": [_output_entry(o) for o in result.outputs],
         "dropped": list(result.dropped), "calls": result.calls, "tokens_in": result.tokens_in,
         "tokens_out": result.tokens_out, "llm_seconds": result.seconds,
-        "executable": bool(execution.executable), "success": bool(execution.success),
-        "steps_run": execution.steps_run, "failed_step": execution.failed_step,
-        "error_type": execution.error_type, "message": execution.message, "gcr": execution.gcr,
-        "unmet": list(execution.unmet), "skipped": [list(s) for s in getattr(execution, "skipped", [])],
-        "name_mismatches": [list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
-        "goal_status": {k: list(v) for k, v in sorted(execution.goal_status.items())},
-        "exec_seconds": time.perf_counter() - exec_started}
-    if too_long is not None:
-        record.update(executable=False, success=False, error_type=PROMPT_TOO_LONG, message=str(too_long),
-                      exec_seconds=0.0)
+        **outcome(task, list(result.plan), rules, options, failure),
+        "exec_seconds": 0.0 if failure else time.perf_counter() - exec_started}
     record["seconds"] = time.perf_counter() - started
     record["kit_seconds"] = record["seconds"] - meter.wall
     return record
+
+
+def outcome(task, plan: list, rules: str, options: Sequence[str], failure: tuple[str, str] | None = None) -> dict:
+    """A record's outcome fields: `plan` executed on `task` under `rules` with `options`. `failure`
+    (error type, message): the planner gave no plan to run (PLANNER_FAULTS), so the task is not
+    executable whatever the empty plan's execution says. The one place records' outcomes come from."""
+    execution = sim.execute(task.scene, list(plan), task.goal, rules=rules, options=options)
+    fields = {
+        "executable": bool(execution.executable), "success": bool(execution.success),
+        "steps_run": execution.steps_run, "failed_step": execution.failed_step,
+        "error_type": execution.error_type, "message": execution.message, "detail": execution.detail,
+        "gcr": execution.gcr, "unmet": list(execution.unmet), "skipped": [list(s) for s in execution.skipped],
+        "name_mismatches": [list(m) for m in execution.name_mismatches],   # diagnostic: mldt runs them by id
+        "goal_status": {k: list(v) for k, v in sorted(execution.goal_status.items())}}
+    if failure is not None:
+        fields.update(executable=False, success=False, error_type=failure[0], message=failure[1])
+    return fields
+
+
+def rescored(record: dict, task, rules: str, options: Sequence[str]) -> dict:
+    """`record` with its outcome taken from executing its plan on `task` as loaded, never from its own
+    fields (a forged `"success": true` counts for nothing); RunError if it was made from other task data."""
+    if record.get("task_sha256") != task_sha256(task):
+        raise RunError(f"the record of task {task.task_id} was made from other task data than the kit's "
+                       f"(its task_sha256 differs): rerun it with this kit's data")
+    failure = (record["error_type"], record.get("message") or "") if record.get("error_type") in PLANNER_FAULTS \
+        else None
+    return {**record, **outcome(task, record.get("plan") or [], rules, options, failure)}
 
 
 def run_fields(manifest: dict) -> dict:
@@ -447,6 +497,8 @@ def _planned(todo: Sequence, planner, backend, rules: str, options: Sequence[str
     finally:
         if gate is not None:
             gate.closed = True
+        if isinstance(planner, plugins.PluginPlanner):
+            planner.abandon()            # a worker mid-task would otherwise hold its thread to its timeout
         pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -465,20 +517,46 @@ class _Gate:
         return getattr(self._backend, name)
 
 
-def load_run(run_dir: str | os.PathLike) -> tuple[dict, list[dict]]:
+def load_run(run_dir: str | os.PathLike, load: Callable[[str], Sequence] | None = None) -> tuple[dict, list[dict]]:
+    """A run directory's manifest and records. With `load` (a set's name -> its tasks, e.g.
+    datagen.load_tasks), the records are checked against the run's set and their outcomes executed
+    again (run_records), as the report does."""
     run_dir = Path(run_dir)
     path = run_dir / MANIFEST
     if not path.exists():
         raise RunError(f"{run_dir} has no {MANIFEST}: not a run directory")
     manifest = read_manifest(path, "the run directory was edited or damaged: rerun it, or leave it out (--runs)")
-    return manifest, run_records(run_dir, manifest)
+    tasks = None
+    if load is not None:
+        dataset = manifest["settings"].get("dataset")
+        try:
+            tasks = {t.task_id: t for t in load(dataset)}
+        except (ValueError, datagen.DataError) as err:
+            raise RunError(f"{run_dir}: its set {dataset!r} cannot be loaded to check its records ({err})") from None
+    return manifest, run_records(run_dir, manifest, tasks=tasks)
 
 
-def run_records(run_dir: Path, manifest: dict, repair: bool = False) -> list[dict]:
+def run_records(run_dir: Path, manifest: dict, repair: bool = False, tasks: Mapping | None = None) -> list[dict]:
     """The records of a run directory, checked against its manifest as `mldt eval` and `mldt report`
-    both need them: each task once, each of the run's dataset and method."""
+    both need them: each task once, each of the run's dataset and method. Given `tasks` (task id ->
+    task, the run's set as loaded), every record must be of one of them, and its outcome is executed
+    again from its plan (`rescored`)."""
     path = Path(run_dir) / RECORDS
     records, seen = read_records(path, repair), set()
+    if tasks is not None:
+        rules, options = run_rules(manifest["settings"])
+        for number, record in enumerate(records, 1):
+            task = tasks.get(record["task_id"])
+            if task is None:
+                raise RunError(f"{path} line {number}: task {str(record['task_id'])[:80]!r} is not a task of the "
+                               f"run's set {manifest['settings'].get('dataset')!r}: the file was edited or mixes "
+                               f"runs; remove that line, then resume")
+            try:
+                own = record.get("rule_options")
+                records[number - 1] = rescored(record, task, record.get("rules") or rules,
+                                               options if own is None else own)
+            except RunError as err:
+                raise RunError(f"{path} line {number}: {err}") from None
     expected = {"dataset": manifest["settings"].get("dataset"), "method": manifest["planner"]["name"]}
     for number, record in enumerate(records, 1):
         if record["task_id"] in seen:
@@ -499,7 +577,10 @@ def find_runs(root: str | os.PathLike = RUNS_DIR) -> list[Path]:
 
 
 class Progress:
-    """One progress line on stderr: tasks done, SR so far, seconds per task, ETA."""
+    """One progress line on stderr: tasks done, SR so far, seconds per task, ETA. `s/task` is wall time
+    over the tasks done since the start (what the ETA needs); `each` is a task's own time, the mean of
+    its records' `seconds`, which is what the summary line's `s per task` means: with --parallel K, K
+    tasks run at once, so each takes up to K times the wall time per task."""
 
     def __init__(self, total: int, previous: Iterable[dict], label: str, enabled: bool = True,
                  stream=None):
@@ -508,6 +589,7 @@ class Progress:
         self.stream = stream or sys.stderr
         self.done, self.successes = len(previous), sum(bool(r["success"]) for r in previous)
         self.started, self.new, self.last_print, self.shown = time.monotonic(), 0, 0.0, -1
+        self.own_seconds = 0.0
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         if self.enabled and self.done:
             print(f"{label}: resuming, {self.done}/{total} tasks already done", file=self.stream)
@@ -517,11 +599,13 @@ class Progress:
         per_task = elapsed / self.new if self.new else 0.0
         eta = per_task * (self.total - self.done)
         sr = 100.0 * self.successes / self.done if self.done else 0.0
+        each = self.own_seconds / self.new if self.new else 0.0
         return (f"{self.label}: {self.done}/{self.total} tasks, SR {sr:.1f} %, "
-                f"{per_task:.2f} s/task, ETA {format_duration(eta)}")
+                f"{per_task:.2f} s/task wall ({each:.2f} s each), ETA {format_duration(eta)}")
 
     def update(self, record: dict) -> None:
         self.done, self.new = self.done + 1, self.new + 1
+        self.own_seconds += float(record.get("seconds") or 0.0)
         self.successes += bool(record["success"])
         now = time.monotonic()
         if not self.enabled or (not self.tty and now - self.last_print < 10 and self.done < self.total):
@@ -585,11 +669,24 @@ def prompt_order(tasks: Sequence, planner, backend) -> Callable[[Any], Any]:
 DEFAULT_MODEL = fetch.DEFAULT_MODEL
 
 
+def safe_name(model_id: str) -> str:
+    """A served model's id as part of a folder name: without a trailing `.gguf`, each run of characters
+    other than ASCII letters, digits, `.`, `_` and `-` (a `/` among them) as one `_`, and no leading
+    `.` (`models/X.gguf` -> `models_X`, `org/name` -> `org_name`)."""
+    stem = model_id[:-5] if model_id.endswith(".gguf") else model_id
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).lstrip(".") or "_"
+
+
 def run_name(method: str, model: str | None, adapter: str | None, demos: int, grammar: bool,
-             rules: str, replay: bool = False) -> str:
-    """The default run directory name: results/runs/<name>/<dataset>."""
-    if method == "oracle":
-        parts = ["oracle"]
+             rules: str, replay: bool = False, uses_model: bool = True, http: bool = False) -> str:
+    """The default run directory name: results/runs/<name>/<dataset> (a planner that uses no model,
+    the oracle or a plugin with `uses_model = False`, is named by the method alone). With `http`,
+    `model` is the id a server lists (HTTPBackend's identity), named by `safe_name`, and `-http` ends it."""
+    if method == "oracle" or not uses_model:
+        parts = [method]
+    elif http:
+        parts = [method, safe_name(model)] + ([Path(adapter).stem] if adapter else []) + [f"n{demos}"] \
+            + (["grammar"] if grammar else []) + ["http"]
     else:
         stem = Path(model or DEFAULT_MODEL).name
         parts = [method, stem[:-5] if stem.endswith(".gguf") else stem]
@@ -671,6 +768,8 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
     all_tasks = list(load(dataset))
     tasks = all_tasks[:limit]
     settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter, rule_options)
+    if backend is None:
+        settings["model"] = None         # the oracle, or a plugin that uses no model
     if shard is not None:
         tasks = shard_tasks(tasks, shard)
         settings["shard"] = f"{shard[0]}/{shard[1]}"
@@ -679,7 +778,8 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
             if stop_when_decided and method != "oracle" else {}
         planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
     else:
-        settings["plugin"] = plugins.plugin_identity(planner)   # changed student code: resume refused
+        settings["plugin"] = planner.identity if isinstance(planner, plugins.PluginPlanner) \
+            else plugins.plugin_identity(planner)               # changed student code: resume refused
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
                label=f"{dataset}/{method}", parallel=parallel)

@@ -11,8 +11,8 @@ and by min-step bin (metrics.py, so grades and runs agree). A task's record is m
 `evaluate.run_task`, which records `mldt eval`'s tasks, so it has a run record's fields. Reports are
 JSON and Markdown, byte-identical for the same submission: sorted keys, no timings or timestamps, the
 file named by its file name.
-`mldt grade DIR/` grades every `*.jsonl` in a folder and writes a leaderboard (Markdown, CSV, HTML)
-ranked by SR, then Exe. `mldt export` writes the tasks and their prompts for planning outside the kit.
+Grading a folder writes a leaderboard (Markdown, CSV, HTML) ranked by SR, then Exe. The commands
+(`mldt grade`, `mldt export`) are in course.py, with assignments and Gradescope's format.
 
 A submission is untrusted data: it is never executed or imported. It is streamed line by line under
 `submission.LIMITS`; every malformed, duplicate, unknown, over-long or badly encoded line gets a message with its
@@ -33,6 +33,7 @@ import json
 import math
 import os
 import sys
+import urllib.parse
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Sequence
@@ -45,7 +46,7 @@ import pages
 import prompts
 from kit import write_atomic
 from llm import ScriptedBackend
-from pages import md, visible
+from pages import md, plain, visible
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
 
 
@@ -117,9 +118,16 @@ class _Submitted:
 def _record(task, rules: str, status: str, line: int | None, kind: str | None, plan: list[str],
             dropped: list[str], cut: int = 0) -> dict:
     """`evaluate.run_task`'s record of `plan` on the task (no timings: a grade is deterministic),
-    plus how the submission gave it: status, line, kind and the lines cut off a run-on answer."""
+    plus how the submission gave it: status, line, kind and the lines cut off a run-on answer, and
+    each goal key as the prompt writes it (`goal_labels`), for the feedback."""
     record = evaluate.comparable(evaluate.run_task(task, _Submitted(plan, dropped), None, rules))
-    return {**record, "status": status, "line": line, "kind": kind, "cut_lines": cut}
+    return {**record, "status": status, "line": line, "kind": kind, "cut_lines": cut,
+            "goal_labels": goal_labels(task)}
+
+
+def goal_labels(task) -> dict[str, str]:
+    """Goal key -> its prompt form (`inside_waterglass_dishwasher(id:35)`), for every key of the task."""
+    return {key: prompts.goal_label(task.scene, key) for key in sorted(task.goal)}
 
 
 def _unrun(task, rules: str, status: str, message: str, line: int | None = None,
@@ -163,6 +171,12 @@ SUGGESTED_IDS = 20
 
 
 def _did_you_mean(task_id: str, known: set[str]) -> str:
+    lowered = task_id.lower()
+    if lowered != task_id and lowered in known:
+        return f"; task ids are lower case: {lowered!r}"
+    prefix = lowered.rsplit("-", 1)[0]
+    if prefix in datagen.DATASETS and not any(k.startswith(prefix + "-") for k in known):
+        return f"; it is a task of {prefix}, which is not among the sets graded"
     close = difflib.get_close_matches(task_id, sorted(known), n=3)
     close.sort(key=lambda k: (-difflib.SequenceMatcher(None, task_id, k).ratio(), k))
     return f"; did you mean {' or '.join(repr(k) for k in close)}?" if close else ""
@@ -179,7 +193,7 @@ def _match(submission: Submission, tasks: Sequence) -> tuple[dict[str, Entry], l
             unknown += 1
             hint = _did_you_mean(entry.task_id, known) if unknown <= SUGGESTED_IDS else ""
             problems.append(Problem(entry.line, "unknown_task", f"task id {entry.task_id[:80]!r} is not "
-                                    f"in the dataset graded{hint}; ignored"))
+                                    f"among the tasks graded{hint}; ignored"))
         elif entry.task_id in chosen:
             problems.append(Problem(entry.line, "duplicate", f"task {entry.task_id!r} already appears on "
                                     f"line {chosen[entry.task_id].line}; the first one is graded, this "
@@ -235,6 +249,9 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
             records.append(_unrun(task, rules, "invalid", f"line {bad.line}: {bad.message}", bad.line))
         else:
             records.append(_unrun(task, rules, "missing", "no line for this task in the submission"))
+    if submission.bytes_read == 0:
+        problems.append(Problem(None, "empty", "the file is empty: no line to grade, so every task counts as "
+                                "missing"))
     if method is None and any(r["kind"] == "output" for r in records):
         problems.append(Problem(None, "method", 'lines hold "output" but no --method was given; those '
                                 f'tasks count as invalid (choose one of {", ".join(OUTPUT_FORMATS)})'))
@@ -255,8 +272,12 @@ def _result_text(rec: dict) -> str:
         return rec["status"]
     if rec["success"]:
         return "success"
+    if rec["executable"] and not rec["plan"]:
+        return "empty plan: " + ("the output has no action lines" if rec["kind"] == "output" else "no steps to run")
     if rec["executable"]:
         return "executable, goal not reached"
+    if rec["failed_step"] is None:          # no plan ran: a plugin's fault (planner_error, timeout)
+        return f"not run: {rec['error_type']}"
     return f"failed at step {rec['failed_step'] + 1} of {len(rec['plan'])}"
 
 
@@ -270,21 +291,25 @@ def _dropped_sample(rec: dict) -> list[str]:
     return [d[:120] for d in rec["dropped"] if not d.startswith("#") and d != "def task():"][:3]
 
 
-def _unmet_text(rec: dict) -> str:
-    return ", ".join(f"{k} ({m}/{r})" for k, (m, r) in rec["goal_status"].items() if m < r)
+def unmet_text(goal_status: dict, labels: dict[str, str]) -> str:
+    """Unmet goals in the prompt's form with met/required: `inside_waterglass_dishwasher(id:35): 0/3`
+    (a key without a label, as in a report written before labels, as the key)."""
+    return ", ".join(f"{labels.get(k, k)}: {m}/{r}" for k, (m, r) in goal_status.items() if m < r)
 
 
-def render_markdown(report: dict) -> str:
+def render_markdown(report: dict, cell=md) -> str:
+    """The report as Markdown; `cell` makes untrusted text safe for a table cell (pages.md for a .md
+    file, pages.plain for a terminal, which shows no HTML entities or escapes)."""
     s = report["summary"]
-    out = [f"# Grade: {md(report['submission'], 120)}", "",
-           f"- dataset: {md(report['dataset'] or '-')}, {s['overall']['n']} tasks; rules `{report['rules']}`",
-           f"- output format: {md(report['method'] or 'none given (plan lines only)')}",
+    out = [f"# Grade: {cell(report['submission'], 120)}", "",
+           f"- dataset: {cell(report['dataset'] or '-')}, {s['overall']['n']} tasks; rules `{report['rules']}`",
+           f"- output format: {cell(report['method'] or 'none given (plan lines only)')}",
            f"- file: {report['bytes']} bytes, sha256 `{report['sha256']}`", "",
            "## Summary", "",
            "| set | tasks | SR % | Exe % | GCR % | graded | missing | invalid |",
            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, row in [("all", s["overall"]), *s["by_dataset"].items()]:
-        out.append(f"| {md(name)} | {row['n']} | {_pct(row['sr'])} | {_pct(row['exe'])} | {_pct(row['gcr'])} "
+        out.append(f"| {cell(name)} | {row['n']} | {_pct(row['sr'])} | {_pct(row['exe'])} | {_pct(row['gcr'])} "
                    f"| {row['graded']} | {row['missing']} | {row['invalid']} |")
     out += ["", "By min-steps (the shortest plan's length):", "",
             "| min steps | tasks | SR % | Exe % | GCR % |", "| --- | ---: | ---: | ---: | ---: |"]
@@ -293,11 +318,11 @@ def render_markdown(report: dict) -> str:
     errors = s["overall"]["errors"]
     if errors:
         out += ["", "Tasks that did not execute, by error type: "
-                + ", ".join(f"{md(k)} {v}" for k, v in errors.items()) + "."]
+                + ", ".join(f"{cell(k)} {v}" for k, v in errors.items()) + "."]
     out += ["", f"## Problems in the file ({len(report['problems'])})", ""]
     if report["problems"]:
         out += ["| line | problem |", "| ---: | --- |"]
-        out += [f"| {p['line'] if p['line'] is not None else '-'} | {md(p['message'], 400)} |"
+        out += [f"| {p['line'] if p['line'] is not None else '-'} | {cell(p['message'], 400)} |"
                 for p in report["problems"]]
     else:
         out.append("None.")
@@ -307,19 +332,23 @@ def render_markdown(report: dict) -> str:
             "| task | set | min steps | result | GCR % | failing step | error | message | unmet goals (met/required) |",
             "| --- | --- | ---: | --- | ---: | --- | --- | --- | --- |"]
     for rec in report["tasks"]:
-        step = md(_failed_line(rec), 120)
-        notes = [rec["message"] or ""]
+        step = cell(_failed_line(rec), 120)
+        notes = [rec["message"] or "", f"({rec['detail']})" if rec.get("detail") else ""]
         if rec["dropped"] and rec["kind"] == "output":
             shown = "; ".join(_dropped_sample(rec))
             notes.append(f"({len(rec['dropped'])} output lines were not actions"
                          + (f", e.g. {shown})" if shown else ", comments only)"))
+        if rec.get("name_mismatches"):
+            shown = ", ".join(f"step {i + 1} names <{name}> but node {nid} is <{cls}>"
+                              for i, name, nid, cls in rec["name_mismatches"][:3])
+            notes.append(f"(run by id alone, as the paper's code does: {shown})")
         if rec["cut_lines"]:
             notes.append(f"({rec['cut_lines']} lines after a repeated prompt line were cut off, as the "
                          f"planner cuts a run-on answer)")
         note = " ".join(n for n in notes if n)
-        out.append(f"| {md(rec['task_id'], 80)} | {md(rec['dataset'])} | {rec['min_steps']} "
-                   f"| {_result_text(rec)} | {100 * rec['gcr']:.1f} | {step} | {md(rec['error_type'] or '')} "
-                   f"| {md(note)} | {md(_unmet_text(rec))} |")
+        out.append(f"| {cell(rec['task_id'], 80)} | {cell(rec['dataset'])} | {rec['min_steps']} "
+                   f"| {_result_text(rec)} | {100 * rec['gcr']:.1f} | {step} | {cell(rec['error_type'] or '')} "
+                   f"| {cell(note, 500)} | {cell(unmet_text(rec['goal_status'], rec.get('goal_labels', {})))} |")
     return "\n".join(out) + "\n"
 
 
@@ -329,15 +358,20 @@ def render_json(report: dict) -> str:
 
 # ----------------------------------------------------------------------------- leaderboards
 
-def leaderboard(reports: Sequence[dict]) -> list[dict]:
-    """Rows ranked by SR, then Exe (ties share a rank; name order within a tie)."""
+def leaderboard(reports: Sequence[dict], roster: dict[str, str] | None = None) -> list[dict]:
+    """Rows ranked by SR, then Exe (ties share a rank; name order within a tie), each with its
+    per-set figures and, given a roster (file name -> student id), the student's id."""
     rows = []
     for rep in reports:
         o = rep["summary"]["overall"]
         rows.append({"submission": rep["submission"], "tasks": o["n"], "sr": o["sr"] or 0.0,
                      "exe": o["exe"] or 0.0, "gcr": o["gcr"], "graded": o["graded"],
                      "missing": o["missing"], "invalid": o["invalid"],
-                     "problems": len(rep["problems"]), "sha256": rep["sha256"]})
+                     "problems": len(rep["problems"]), "sha256": rep["sha256"],
+                     "by_set": {d: {k: row[k] for k in ("sr", "exe", "gcr")}
+                                for d, row in rep["summary"]["by_dataset"].items()}})
+        if roster is not None:
+            rows[-1]["student_id"] = roster.get(rep["submission"], "")
     rows.sort(key=lambda r: (-r["sr"], -r["exe"], r["submission"]))
     for i, row in enumerate(rows):
         same = i and (row["sr"], row["exe"]) == (rows[i - 1]["sr"], rows[i - 1]["exe"])
@@ -348,42 +382,62 @@ def leaderboard(reports: Sequence[dict]) -> list[dict]:
 LEADERBOARD_COLUMNS = ("rank", "submission", "sr", "exe", "gcr", "tasks", "graded", "missing",
                        "invalid", "problems", "sha256")
 _HEADINGS = {"sr": "SR %", "exe": "Exe %", "gcr": "GCR %"}
+_TEXT_COLUMNS = ("submission", "student_id", "sha256")
 
 
 def _cell(row: dict, key: str) -> str:
     return _pct(row[key]) if key in _HEADINGS else str(row[key])
 
 
-def leaderboard_markdown(rows: Sequence[dict], title: str) -> str:
-    cols = LEADERBOARD_COLUMNS[:-1]
-    out = [f"# {md(title)}", "", "Ranked by SR, then Exe.", "",
+def _columns(rows: Sequence[dict]) -> tuple[str, ...]:
+    return LEADERBOARD_COLUMNS[:2] + (("student_id",) if rows and "student_id" in rows[0] else ()) \
+        + LEADERBOARD_COLUMNS[2:]
+
+
+def leaderboard_markdown(rows: Sequence[dict], title: str, cell=md) -> str:
+    cols = _columns(rows)[:-1]
+    out = [f"# {cell(title)}", "", "Ranked by SR, then Exe.", "",
            "| " + " | ".join(_HEADINGS.get(c, c) for c in cols) + " |",
-           "| " + " | ".join("---" if c == "submission" else "---:" for c in cols) + " |"]
-    out += ["| " + " | ".join(md(_cell(r, c), 120) for c in cols) + " |" for r in rows]
+           "| " + " | ".join("---" if c in _TEXT_COLUMNS else "---:" for c in cols) + " |"]
+    out += ["| " + " | ".join(cell(_cell(r, c), 120) for c in cols) + " |" for r in rows]
     return "\n".join(out) + "\n"
 
 
 def leaderboard_csv(rows: Sequence[dict]) -> str:
+    """The gradebook: the leaderboard's columns, then SR, Exe and GCR of each set graded."""
     def safe(text: str) -> str:      # a spreadsheet would run a cell starting like a formula
         text = visible(text, 200)
         return "'" + text if text[:1] in ("=", "+", "-", "@") else text
+    sets = list(dict.fromkeys(d for row in rows for d in row["by_set"]))
+    per_set = [(d, k) for d in sets for k in ("sr", "exe", "gcr")]
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
-    writer.writerow(LEADERBOARD_COLUMNS)
+    writer.writerow(_columns(rows) + tuple(f"{d}_{k}" for d, k in per_set))
     for row in rows:
-        writer.writerow([safe(row[c]) if c == "submission" else _cell(row, c) for c in LEADERBOARD_COLUMNS])
+        writer.writerow([safe(row[c]) if c in ("submission", "student_id") else _cell(row, c) for c in _columns(rows)]
+                        + [_pct(row["by_set"].get(d, {}).get(k)) for d, k in per_set])
     return buffer.getvalue()
 
 
+def page_name(submission: str) -> str:
+    """The file name of a submission's own page beside the leaderboard."""
+    return f"{Path(submission).stem}.grade.html"
+
+
 def leaderboard_html(rows: Sequence[dict], title: str) -> str:
-    cols = LEADERBOARD_COLUMNS[:-1]
-    head = "".join(f"<th>{html.escape(_HEADINGS.get(c, c))}</th>" for c in cols)
+    """The leaderboard page: every name links to its own page (page_name), numbers right-aligned."""
+    cols = _columns(rows)[:-1]
     numeric = ' class="n"'
-    body = "".join("<tr>" + "".join(
-        f"<td{'' if c == 'submission' else numeric}>{html.escape(visible(_cell(r, c), 120))}</td>"
-        for c in cols) + "</tr>\n" for r in rows)
-    note = ('<p class="note">Ranked by SR, then Exe (ties share a rank). SR: tasks whose goal was reached; '
-            "Exe: tasks whose plan ran without a failing step (an empty plan counts); GCR: goal "
+    head = "".join(f"<th{'' if c in _TEXT_COLUMNS else numeric}>{html.escape(_HEADINGS.get(c, c))}</th>" for c in cols)
+
+    def td(row, c):
+        if c == "submission":
+            link = urllib.parse.quote(page_name(row["submission"]))
+            return f'<td><a href="{link}">{pages.html_text(row[c], 120)}</a></td>'
+        return f"<td{'' if c in _TEXT_COLUMNS else numeric}>{pages.html_text(_cell(row, c), 120)}</td>"
+    body = "".join("<tr>" + "".join(td(r, c) for c in cols) + "</tr>\n" for r in rows)
+    note = ('<p class="note">Ranked by SR, then Exe (ties share a rank); a name opens its page. SR: tasks whose '
+            "goal was reached; Exe: tasks whose plan ran without a failing step (an empty plan counts); GCR: goal "
             "conditions met over all goal conditions. Missing and invalid tasks count as failed.</p>")
     return pages.html_page(title, f"{note}\n<table>\n<tr>{head}</tr>\n{body}</table>")
 
@@ -420,27 +474,61 @@ def _output_folder(out: str | os.PathLike) -> Path:
     return out
 
 
+def report_from_run(name: str, sha256: str, size: int, records: Sequence[dict], tasks: Sequence,
+                    rules: str = "mldt", dataset: str = "") -> dict:
+    """A grade report of a plugin's run (`mldt grade --planners`): each task's plan, as the worker
+    returned it, executed here again on the task as loaded; a plugin's fault (planner_error, timeout,
+    prompt_too_long) leaves the task unrun, with the run's message."""
+    by_id = {r["task_id"]: r for r in records}
+    graded = []
+    for task in tasks:
+        run = by_id.get(task.task_id)
+        if run is None:
+            graded.append(_unrun(task, rules, "missing", "the planner did not plan this task"))
+        elif run["error_type"] in evaluate.PLANNER_FAULTS:
+            rec = _unrun(task, rules, "graded", run["message"] or run["error_type"])
+            graded.append({**rec, "error_type": run["error_type"]})
+        else:
+            graded.append(_record(task, rules, "graded", None, "plan", list(run["plan"]), list(run["dropped"])))
+    return {"submission": name, "sha256": sha256, "bytes": size, "dataset": dataset, "method": None,
+            "rules": rules, "limits": asdict(LIMITS), "problems": [], "summary": summarize(graded), "tasks": graded}
+
+
 def grade_file(path: str | os.PathLike, tasks: Sequence, method: str | None = None, rules: str = "mldt",
                dataset: str = "", limits: Limits = LIMITS) -> dict:
     return grade(read_submission(path, limits), tasks, method, rules, dataset, limits)
 
 
-def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathLike, method: str | None = None,
-                 rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS) -> tuple[list[dict], list[str]]:
-    """Grade every `*.jsonl` file in `folder` (not its subfolders), write each report and the
-    leaderboard into `out`; the leaderboard rows, and why each file that could not be read (and
-    is not on the leaderboard) was left out. Other `*.jsonl` entries (links, pipes, folders, a file
-    named just `.jsonl`) are skipped with a note; `out` must not be a symbolic link."""
-    folder, out = Path(folder), _output_folder(out)
+def submission_files(folder: str | os.PathLike) -> list[Path]:
+    """The `*.jsonl` files of `folder` (not its subfolders), sorted; every other entry that looks
+    meant as a submission (a link, a folder, `.json`, `.JSONL`, `.jsonl.txt`, a bare `.jsonl`) is
+    skipped with a note saying how to have it graded."""
     files = []
-    for path in sorted(p for p in folder.iterdir() if p.name.endswith(".jsonl")):
+    for path in sorted(Path(folder).iterdir()):
+        name, lowered = path.name, path.name.lower()
+        if not (lowered.endswith((".jsonl", ".json", ".jsonl.txt", ".json.txt"))):
+            continue
         skip = ("a symbolic link (copy the file itself to grade it)" if path.is_symlink() else
                 "not a regular file" if not path.is_file() else
-                "no name before .jsonl (rename it NAME.jsonl)" if path.name == ".jsonl" else None)
+                "no name before .jsonl (rename it NAME.jsonl)" if name == ".jsonl" else
+                None if name.endswith(".jsonl") else
+                f"submissions are *.jsonl files (rename it {name.split('.')[0] or 'NAME'}.jsonl to grade it)")
         if skip:
-            print(f"note: skipping {path.name!r}: {skip}", file=sys.stderr)
+            print(f"note: skipping {name!r}: {skip}", file=sys.stderr)
         else:
             files.append(path)
+    return files
+
+
+def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathLike, method: str | None = None,
+                 rules: str = "mldt", dataset: str = "", limits: Limits = LIMITS, page=None,
+                 roster: dict[str, str] | None = None) -> tuple[list[dict], list[str]]:
+    """Grade every submission file of `folder` (submission_files), write each report (JSON, Markdown,
+    and `page(report)` as NAME.grade.html where given) and the leaderboard into `out`; the leaderboard
+    rows, and why each file that could not be read (and is not on the leaderboard) was left out.
+    `out` must not be a symbolic link."""
+    folder, out = Path(folder), _output_folder(out)
+    files = submission_files(folder)
     if not files:
         raise GradeError(f"no *.jsonl submissions in folder {folder.name!r}")
     reports, unreadable = [], []
@@ -456,15 +544,27 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
             unreadable.append(f"grading {path.name!r} failed: {type(err).__name__}: {visible(err, 200)} "
                               f"(a bug in the kit: please report it with the file)")
             continue
-        write_atomic(out / f"{path.stem}.grade.json", render_json(report))
-        write_atomic(out / f"{path.stem}.grade.md", render_markdown(report))
+        write_reports(out, report, page)
         reports.append(report)
-    rows = leaderboard(reports)
+    rows = leaderboard(reports, roster)
     title = f"Leaderboard: {dataset}" + (f" ({method} outputs)" if method else "")
+    write_leaderboard(out, rows, title)
+    return rows, unreadable
+
+
+def write_reports(out: Path, report: dict, page=None) -> None:
+    """NAME.grade.json and NAME.grade.md (and NAME.grade.html from `page(report)`) in `out`."""
+    stem = Path(report["submission"]).stem
+    write_atomic(out / f"{stem}.grade.json", render_json(report))
+    write_atomic(out / f"{stem}.grade.md", render_markdown(report))
+    if page is not None:
+        write_atomic(out / page_name(report["submission"]), page(report))
+
+
+def write_leaderboard(out: Path, rows: Sequence[dict], title: str) -> None:
     write_atomic(out / "leaderboard.md", leaderboard_markdown(rows, title))
     write_atomic(out / "leaderboard.csv", leaderboard_csv(rows))
     write_atomic(out / "leaderboard.html", leaderboard_html(rows, title))
-    return rows, unreadable
 
 
 # ----------------------------------------------------------------------------- export
@@ -504,83 +604,3 @@ def export_jsonl(rows: Sequence[dict]) -> str:
 
 
 # ----------------------------------------------------------------------------- command line
-
-def _cmd_grade(args) -> int:
-    try:
-        tasks = load_dataset(args.dataset, args.split)
-        target = Path(args.submission)
-        if target.is_dir():
-            out = Path(args.out) if args.out else target / "grades"
-            rows, unreadable = grade_folder(target, tasks, out, args.method, args.rules, args.dataset)
-            sys.stdout.write(json.dumps(rows, indent=2, sort_keys=True) + "\n" if args.json
-                             else leaderboard_markdown(rows, f"Leaderboard: {args.dataset}"))
-            print(f"reports and leaderboard.{{md,csv,html}} written to {out}", file=sys.stderr)
-            for reason in unreadable:
-                print(f"error: {reason}; it is not on the leaderboard: make it readable and grade again",
-                      file=sys.stderr)
-            return 1 if unreadable else 0
-        report = grade_file(target, tasks, args.method, args.rules, args.dataset)
-        text_json, text_md = render_json(report), render_markdown(report)
-        if args.out:
-            out, stem = _output_folder(args.out), Path(report["submission"]).stem
-            write_atomic(out / f"{stem}.grade.json", text_json)
-            write_atomic(out / f"{stem}.grade.md", text_md)
-    except (GradeError, SubmissionError) as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    except OSError as err:
-        where = f" {str(err.filename)!r}" if err.filename else ""
-        print(f"error: cannot read or write{where}: {err.strerror or err}", file=sys.stderr)
-        return 1
-    sys.stdout.write(text_json if args.json else text_md)
-    return 0
-
-
-def _cmd_export(args) -> int:
-    try:
-        text = export_jsonl(export_tasks(load_dataset(args.dataset, args.split), args.method, args.demos))
-    except GradeError as err:
-        print(f"error: {err}", file=sys.stderr)
-        return 2
-    if args.out:
-        try:
-            write_atomic(Path(args.out), text)
-        except OSError as err:
-            print(f"error: cannot write {args.out}: {err.strerror or err}", file=sys.stderr)
-            return 1
-        print(f"{text.count(chr(10))} tasks written to {args.out}", file=sys.stderr)
-    else:
-        sys.stdout.write(text)
-    return 0
-
-
-def register(subparsers) -> None:
-    p = subparsers.add_parser(
-        "grade", help="grade a submission (JSONL: plans or model outputs) or a folder of them",
-        description="Grade a JSONL submission (one {task_id, plan | output} object per line) or every "
-                    "*.jsonl file in a folder (with a leaderboard). Submissions are read as data, "
-                    "never executed.")
-    p.add_argument("submission", help="a .jsonl file, or a folder of them")
-    p.add_argument("--dataset", required=True, help="indistribution, novelscenes, noveltasks, longtasks, "
-                   "a comma-separated list, or all")
-    p.add_argument("--split", default="test", help="dataset split (default: test)")
-    p.add_argument("--method", choices=list(OUTPUT_FORMATS), default=None,
-                   help="how to parse `output` lines: the method whose output format they hold")
-    p.add_argument("--rules", choices=("mldt", "vh"), default="mldt", help="executor rules (default: mldt)")
-    p.add_argument("--out", default=None, help="folder to write NAME.grade.{json,md} into (a folder "
-                   "submission: also the leaderboard; default DIR/grades)")
-    p.add_argument("--json", action="store_true", help="print the JSON report instead of the Markdown one")
-    p.set_defaults(run=_cmd_grade)
-
-    e = subparsers.add_parser(
-        "export", help="write tasks and their prompts as JSONL, for planning outside the kit",
-        description="One JSON line per task: id, dataset, goal, min-steps and the prompts the method's "
-                    "planner sends (for mldt/mldt-goal, the task-level prompts and the action-level "
-                    "template). Plan with any model, then submit the answers as `output` lines to "
-                    "`mldt grade --method M`.")
-    e.add_argument("--dataset", required=True, help="a dataset, a comma-separated list, or all")
-    e.add_argument("--split", default="test", help="dataset split (default: test)")
-    e.add_argument("--method", required=True, choices=list(OUTPUT_FORMATS))
-    e.add_argument("--demos", type=int, default=0, help="retrieved demos per prompt (default 0)")
-    e.add_argument("--out", default=None, help="file to write (default: standard output)")
-    e.set_defaults(run=_cmd_export)

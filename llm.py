@@ -373,6 +373,11 @@ class LlamaBackend(Backend):
                     self.threads, self.threads_batch, n_batch, self.repack)
         if load_key in _LLAMAS:
             return _LLAMAS[load_key]
+        try:
+            import llama_cpp  # noqa: F401
+        except ImportError:
+            raise ModelError("llama-cpp-python is not installed here (a grading install leaves it out): "
+                             "`make install` in the kit's folder installs it (docs/grading.md)") from None
         _silence_llama_logging()
         from llama_cpp import Llama
         _LOG.clear()

@@ -76,7 +76,14 @@ def fmt(value: float, digits: int = 2) -> str:
     return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
 
 
+# Error types that are not the plan's but the planner's (plugins.py): the summary names them.
+PLANNER_FAULTS = {"planner_error": "planner error", "timeout": "timeout"}
+
+
 def summary_line(label: str, records: Sequence[dict]) -> str:
     m = metrics(records)
+    faults = [f"{m['errors'][t]} {name}{'s' if m['errors'][t] > 1 else ''}"
+              for t, name in PLANNER_FAULTS.items() if m["errors"].get(t)]
     return (f"{label}: SR {fmt(m['sr'])} %, Exe {fmt(m['exe'])} %, GCR {fmt(m['gcr'])} % "
-            f"over {m['n']} tasks; {fmt(m['calls'])} calls, {fmt(m['seconds'], 2)} s per task")
+            f"over {m['n']} tasks; {fmt(m['calls'])} calls, {fmt(m['seconds'], 2)} s per task"
+            + (f"; {', '.join(faults)} (see each record's message)" if faults else ""))

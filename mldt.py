@@ -86,6 +86,7 @@ METHOD_POOLS = {"embodied": {"embodied": "embodied"}, "react": {"react": "react"
 
 @dataclass
 class PlanResult:
+    """What a planner returns: the plan (script lines), one output per model call, their counts."""
     plan: list[str]
     outputs: list[dict] = field(default_factory=list)
     calls: int = 0
@@ -93,6 +94,24 @@ class PlanResult:
     tokens_out: int = 0
     seconds: float = 0.0
     dropped: list[str] = field(default_factory=list)
+
+    @classmethod
+    def from_completion(cls, prompt: str, completion, level: str = "embodied",
+                        marker: str = P.GOAL_MARKER) -> "PlanResult":
+        """The plan of one model answer (`backend.complete(prompt, ...)`), read as the kit's planners
+        read theirs (P.read_answer: cut at `marker`, then script lines), with the call recorded."""
+        plan, dropped, _ = P.read_answer(completion.text, prompt, marker, parse_actions)
+        output = {"level": level, "prompt": prompt, "text": completion.text, "tokens_in": completion.tokens_in,
+                  "tokens_out": completion.tokens_out, "seconds": completion.seconds,
+                  "finish_reason": completion.finish_reason, "key": completion.key}
+        return cls(plan=plan, outputs=[output], calls=1, tokens_in=completion.tokens_in,
+                   tokens_out=completion.tokens_out, seconds=completion.seconds, dropped=dropped)
+
+    def __add__(self, other: "PlanResult") -> "PlanResult":
+        """Two parts of one plan, in order (a planner that makes several calls adds their results)."""
+        return PlanResult(self.plan + other.plan, self.outputs + other.outputs, self.calls + other.calls,
+                          self.tokens_in + other.tokens_in, self.tokens_out + other.tokens_out,
+                          self.seconds + other.seconds, self.dropped + other.dropped)
 
 
 class LLMPlanner:
@@ -198,10 +217,7 @@ class LLMPlanner:
             shown = self._pool(pool).top(query, self.demos) if self.demos else []
             prompt = header + P.insert_demos(shown) + body
             reply = respond(level, prompt, unit, until(level, marker, parse, plan))
-            # The paper keeps the text after the last copy of the prompt, strips it, cuts it at the
-            # marker, then parses (llm_policy.py).
-            kept, truncated = P.truncate(P.after_prompt(reply["text"], prompt).strip(), marker)
-            parsed, dropped = parse(kept)
+            parsed, dropped, truncated = P.read_answer(reply["text"], prompt, marker, parse)
             outputs.append({"level": level, "prompt": prompt, **reply, "unit": unit, "pool": pool,
                             "header": header, "truncated": truncated, "parsed": parsed,
                             "dropped": dropped})

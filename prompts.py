@@ -3,7 +3,8 @@
 This module turns a scene and a goal into the text MLDT's released inference code (`llm_policy.py`)
 sends to the model, and turns what the model writes back into VirtualHome script lines:
 
-* `goal_text`: the goal dict as `closed_microwave(id:158): 1,...,` (with the code's trailing comma),
+* `goal_text`: the goal dict as `closed_microwave(id:158): 1,...,` (with the code's trailing comma;
+  `goal_label`: one key in that form, which grading and `mldt trace` show unmet goals in),
   `split_goal`: the goal-level rule (group predicates by target id, first-appearance order),
   `location_line`: the `# key object location:` clauses, `goal_prompt` / `action_prompt`: whole prompts
   from the templates in `prompts/`, `demo_content`: a demo as it is stored in a pool;
@@ -105,20 +106,20 @@ _ID = re.compile(r"\(id:(\d+)\)")
 def goal_text(scene, goal: dict[str, int]) -> str:
     """The code's `set_goal`: entries with count > 0 in dict order, the trailing id field of each key
     replaced by `<class>(id:<id>)`, then `: <count>,`. Always ends with a comma (when not empty)."""
-    text = []
-    for key, count in goal.items():
-        if count <= 0:
-            continue
-        field = key.split("_")[-1]
-        try:
-            target = int(field)
-            name = scene.class_of(target)
-        except (ValueError, KeyError, IndexError):
-            raise ValueError(f"goal key {key!r}: its last field must be the id of a node in the scene "
-                             f"(keys look like 'inside_plate_152' or 'closed_152')") from None
-        # str.replace as in the code: every occurrence of the id text (only one in real keys).
-        text.append(key.replace(field, f"{name}(id:{target})") + f": {count},")
-    return "".join(text)
+    return "".join(f"{goal_label(scene, key)}: {count}," for key, count in goal.items() if count > 0)
+
+
+def goal_label(scene, key: str) -> str:
+    """One goal key as the prompt writes it: `inside_waterglass_35` -> `inside_waterglass_dishwasher(id:35)`."""
+    field = key.split("_")[-1]
+    try:
+        target = int(field)
+        name = scene.class_of(target)
+    except (ValueError, KeyError, IndexError):
+        raise ValueError(f"goal key {key!r}: its last field must be the id of a node in the scene "
+                         f"(keys look like 'inside_plate_152' or 'closed_152')") from None
+    # str.replace as in the code: every occurrence of the id text (only one in real keys).
+    return key.replace(field, f"{name}(id:{target})")
 
 
 def full_goal(text: str, trailing_comma: bool = FULL_GOAL_TRAILING_COMMA) -> str:
@@ -215,6 +216,15 @@ def truncate(text: str, marker: str) -> tuple[str, bool]:
     if marker in text:
         return text.split(marker)[0], True
     return text, False
+
+
+def read_answer(text: str, prompt: str, marker: str, parse) -> tuple[list[str], list[str], bool]:
+    """The paper's post-processing of one answer (llm_policy.py): the text after the last copy of
+    the prompt, stripped, cut at `marker`, then `parse`d; (parsed lines, dropped lines, whether
+    anything was cut)."""
+    kept, truncated = truncate(after_prompt(text, prompt).strip(), marker)
+    parsed, dropped = parse(kept)
+    return parsed, dropped, truncated
 
 
 _SUBTASK_PUT = re.compile(r"(grab|put) (.+) (in|on) (.+)")

@@ -18,7 +18,7 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import datagen
 import evaluate
@@ -70,24 +70,81 @@ def config_label(manifest: dict) -> str:
     return ", ".join(parts)
 
 
-def gather(run_dirs: Sequence[str | os.PathLike]) -> dict:
+# A run's settings that say which part of a row it is, not what the row is (row_identity).
+PART_OF_A_ROW = ("dataset", "split", "tasks", "limit", "dataset_sha256", "shard", "model", "adapter")
+
+
+def row_identity(manifest: dict) -> dict:
+    """Everything of a run that can change its answers or outcomes: the backend's identity (kind, model
+    and adapter sha256s, every setting, the runaway stop), the planner's settings (a plugin's name and
+    source sha256 among them) and the rule options. Two runs are one row only where these agree."""
+    rules, options = evaluate.run_rules(manifest["settings"])
+    settings = {k: v for k, v in manifest["settings"].items() if k not in PART_OF_A_ROW}
+    return {"backend": manifest["backend"], "planner": manifest["planner"],
+            "settings": {**settings, "rules": rules, "rule_options": options}}
+
+
+def _shown_value(value) -> str:
+    text = "none" if value in (None, "") else value if isinstance(value, str) else json.dumps(value)
+    return text[:8] if len(text) == 64 and text.isalnum() else text[:24]    # a sha256: its first 8 digits
+
+
+def _flat(value, prefix: str = "") -> dict:
+    if not isinstance(value, dict) or not value:
+        return {prefix[:-1]: value}
+    return {k: v for key in value for k, v in _flat(value[key], f"{prefix}{key}.").items()}
+
+
+def differing_labels(identities: Sequence[dict]) -> list[str]:
+    """For runs that share a label but are not one row, what tells each apart: as few of the fields
+    whose values differ among them as make every label distinct, as `name value` (each time the field
+    that splits the most, the backend's kind first among equals)."""
+    flat = [_flat(identity) for identity in identities]
+    value = lambda f, k: _shown_value(f.get(k))                                # noqa: E731
+    fields = sorted({k for f in flat for k in f if len({value(g, k) for g in flat}) > 1},
+                    key=lambda k: (k != "backend.kind", k))
+    chosen: list[str] = []
+    while fields and len({tuple(value(f, k) for k in chosen) for f in flat}) < len(flat):
+        best = max(fields, key=lambda k: len({tuple(value(f, c) for c in chosen + [k]) for f in flat}))
+        chosen.append(best)
+        fields.remove(best)
+    return [", ".join(f"{k.rsplit('.', 1)[-1]} {value(f, k)}" for k in chosen) for f in flat]
+
+
+def run_tasks(dataset: str) -> list:
+    """The tasks a run's records are checked against (gather's default): the kit's test set."""
+    return datagen.load_tasks(dataset)
+
+
+def gather(run_dirs: Sequence[str | os.PathLike], load: Callable[[str], Sequence] | None = None) -> dict:
     """{(method, config): {dataset: {"records", "manifest", "dir"}}}; where two run directories hold
-    the same cell, the one with more records wins (a note says so). Two adapters of one file name
-    (a retrained one kept elsewhere) are told apart by their sha256's first 8 digits in the label;
-    so a row's label depends on which other runs are gathered with it."""
+    the same cell of one row (row_identity), the one with more records wins (a note says so). Two adapters
+    of one file name (a retrained one kept elsewhere) are told apart by their sha256's first 8 digits
+    in the label, and runs that share a label but not a row by what differs (differing_labels); so a
+    row's label depends on which other runs are gathered with it, and no run is ever dropped for another.
+    Every record is checked against its set as `load` gives it, and its outcome executed again from its
+    plan (evaluate.load_run): a record's own success, Exe or GCR never counts."""
     runs, adapters = [], {}
     for run_dir in run_dirs:
-        manifest, records = evaluate.load_run(run_dir)
+        manifest, records = evaluate.load_run(run_dir, load or run_tasks)
         key = (manifest["planner"]["name"], config_label(manifest))
         sha = manifest["backend"].get("adapter_sha256")
-        runs.append((run_dir, manifest, records, key, sha))
+        runs.append([run_dir, manifest, records, key, sha])
         if sha:
             adapters.setdefault(key, set()).add(sha)
+    rows: dict = {}
+    for run in runs:
+        if run[4] and len(adapters[run[3]]) > 1:
+            run[3] = (run[3][0], f"{run[3][1]}, adapter {run[4][:8]}")
+        rows.setdefault(run[3], {}).setdefault(evaluate.canonical_json(row_identity(run[1])), row_identity(run[1]))
+    for key, identities in rows.items():
+        if len(identities) > 1:
+            rows[key] = dict(zip(identities, differing_labels(list(identities.values()))))
     cells: dict = {}
     for run_dir, manifest, records, key, sha in runs:
         dataset = manifest["settings"].get("dataset") or (records[0]["dataset"] if records else "?")
-        if sha and len(adapters[key]) > 1:
-            key = (key[0], f"{key[1]}, adapter {sha[:8]}")
+        if len(rows[key]) > 1:
+            key = (key[0], f"{key[1]}, {rows[key][evaluate.canonical_json(row_identity(manifest))]}")
         old = cells.setdefault(key, {}).get(dataset)
         if old is not None:
             keep = old if len(old["records"]) >= len(records) else None
@@ -662,11 +719,11 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
 
 def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike = REPORT_DIR,
                  tasks_by_dataset: dict | None = None, paper: dict | None = None,
-                 spot_check: dict | None = None) -> Path:
-    """Write every table (md + csv), figure (svg) and report.html into `out_dir`."""
+                 spot_check: dict | None = None, load: Callable[[str], Sequence] | None = None) -> Path:
+    """Write every table (md + csv), figure (svg) and report.html into `out_dir` (`load`: see gather)."""
     out_dir = Path(out_dir)
     paper = paper or load_paper()
-    cells = gather(run_dirs)                 # first, so that a damaged run leaves no half-written report
+    cells = gather(run_dirs, load)                 # first, so that a damaged run leaves no half-written report
     out_dir.mkdir(parents=True, exist_ok=True)
     tables = [
         ("table1", "Table 1: the test sets, ours beside the paper's", table1(tasks_by_dataset or {}, paper),
@@ -683,7 +740,8 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
          ONLY_A_FIGURE),
         ("errors", "Error breakdown: share of tasks (%) ending on each error type, pooled",
          error_table(cells), "A task has at most one error: execution stops at the first failing step. "
-         "prompt_too_long: the prompt did not fit the model's context (no plan). empty plan: executable "
+         "prompt_too_long: the prompt did not fit the model's context (no plan). planner_error, timeout: "
+         "a plugin raised, returned no PlanResult or died, or ran past --task-timeout (no plan). empty plan: executable "
          "tasks whose plan has no step (counted executable, as in the paper). runaway: tasks with a "
          "completion that ran to its token cap (finish_reason length), whatever the task's outcome. "
          "loop-stopped: tasks with a completion the runaway stop ended once it repeated itself (finish_reason "

@@ -291,7 +291,7 @@ def live_plan(rows: str = "all", methods: Sequence[str] | None = None, adapters:
 def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_MODEL,
              out_root: Path = LIVE_DIR, limit: int | None = None, progress: bool = True,
              backend=None, load=None, transcripts: Path = TRANSCRIPTS_DIR, parallel: int = 1,
-             datasets: Sequence[str] = DATASETS) -> list[Path]:
+             datasets: Sequence[str] = DATASETS, shard: tuple[int, int] | None = None) -> list[Path]:
     """Run the live plan (resumable) on `datasets`: entries (method, demos) or (method, demos,
     adapter); the default is LIVE_PLAN then `tuned_plan()`. Every completion is recorded in the
     transcript store of its model and adapter in `transcripts` (the shipped folder itself: the store
@@ -299,12 +299,14 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
     it and goes on live where it stopped). `backend` stands in for every model (tests); by default each model and
     adapter is opened once, with the runaway rule of the rows shipped from its store
     (store_loop_rule). `parallel`: tasks planned at once, their calls decoded together (evaluate.run;
-    the same records and transcript entries as one at a time)."""
+    the same records and transcript entries as one at a time). `shard` (I, N): only that part of each
+    row's tasks (evaluate.shard_tasks), in `<run>-shardIofN/` (docs/serving.md gathers the parts)."""
     plan = LIVE_PLAN + tuned_plan(model) if plan is None else plan
     dirs, stores = [], {}
     for at, (method, demos, *rest) in enumerate(plan):
         adapter = rest[0] if rest else None
-        name = evaluate.run_name(method, model, adapter, demos, False, "mldt")
+        name = evaluate.run_name(method, model, adapter, demos, False, "mldt") + \
+            (f"-shard{shard[0]}of{shard[1]}" if shard else "")
         live = None
         if method != "oracle":
             if adapter not in stores:
@@ -318,7 +320,7 @@ def live_run(plan: Sequence[tuple] | None = None, model: str = evaluate.DEFAULT_
             run_dir = out_root / name / dataset
             evaluate.evaluate_dataset(dataset, method, live, run_dir, demos=demos, limit=limit, model=model,
                                       adapter=adapter, progress=progress, load=load,
-                                      stop_when_decided=STOP_WHEN_DECIDED, parallel=parallel)
+                                      stop_when_decided=STOP_WHEN_DECIDED, parallel=parallel, shard=shard)
             dirs.append(run_dir)
         later = {entry[2] if len(entry) > 2 else None for entry in plan[at + 1:] if entry[0] != "oracle"}
         if backend is None and parallel > 1 and live is not None and adapter not in later:
@@ -473,6 +475,8 @@ def register(subparsers) -> None:
     p.add_argument("--datasets", nargs="+", choices=DATASETS, default=None,
                    help="with --live: only these test sets (default all four); two runs of one row on "
                         "different sets may run at once, in one checkout: they share its store")
+    p.add_argument("--shard", metavar="I/N", help="with --live: only shard I of N of each row's tasks (1-based; "
+                   "docs/serving.md: a job array, and gathering the shards)")
     p.add_argument("--ship", action="store_true", help="copy finished live transcripts into data/transcripts "
                    "(with --live or alone; both first retire the runs of adapters retrained since)")
     p.add_argument("--no-report", action="store_true",
@@ -513,6 +517,9 @@ def cmd_reproduce(args) -> int:
             raise RunError("--no-report goes with --live (the other commands exist to build the report)")
         if args.datasets and not args.live:
             raise RunError("--datasets goes with --live (the rebuild replays every shipped set)")
+        if args.shard and not args.live:
+            raise RunError("--shard goes with --live (the rebuild replays every shipped row whole)")
+        shard = evaluate.parse_shard(args.shard) if args.shard else None
         if args.parallel < 1:
             raise RunError(f"--parallel {args.parallel}: give a whole number of tasks >= 1")
         plan = live_plan(args.rows, args.methods, model=args.model) if args.live else None
@@ -525,7 +532,8 @@ def cmd_reproduce(args) -> int:
             return 0
         if args.live:
             dirs = live_run(plan, model=args.model, limit=args.limit, parallel=args.parallel,
-                            datasets=[d for d in DATASETS if d in (args.datasets or DATASETS)])
+                            datasets=[d for d in DATASETS if d in (args.datasets or DATASETS)],
+                            **({"shard": shard} if shard else {}))
             check = None
             if args.ship:
                 print(f"shipped {len(ship())} finished runs into {_shown(TRANSCRIPTS_DIR)}")

@@ -4,6 +4,8 @@
 indexes (nothing is copied until a step changes it) and is changed only by a successful step: every
 action function checks all its preconditions first and touches the state only after the last check
 passed, so a failed step leaves the state exactly as it was. The action functions are in `actions.py`.
+`failure_detail` words a failed check's context (the closed container, the hands' contents, the
+agent's place) from its missing precondition atoms: a record's `detail`, beside VirtualHome's message.
 
 Rule sets (the reference is shared/reference/virtualhome-semantics.md, cited as "ref 2.4" and so on;
 the named options and their evidence are in docs/protocol-fidelity.md):
@@ -255,3 +257,105 @@ def atom_holds(st: State, atom: tuple) -> bool:
     if kind == "OPEN":
         return "OPEN" in st.states(atom[1])
     raise ValueError(f"unknown precondition atom {atom!r}")
+
+
+# ---- context for a failed check (a record's `detail`) --------------------------------------------------
+
+def short_name(st: State, node: int) -> str:
+    """`plate(80)`: how details and traces name a node."""
+    return f"{st.scene._class.get(node, '?')}({node})"
+
+
+def _names(st: State, nodes) -> str:
+    return ", ".join(short_name(st, n) for n in nodes)
+
+
+def placement(st: State, node: int) -> str:
+    """Where a node is: its first non-room INSIDE parent, else ON parent, else its room (`inside cabinet(51)`)."""
+    for rel, word in (("INSIDE", "inside"), ("ON", "on")):
+        for parent in st.targets(node, rel):
+            if not st.is_room(parent):
+                return f"{word} {short_name(st, parent)}"
+    room = st.room_of(node)
+    return f"in {short_name(st, room)}" if room is not None else "in no room"
+
+
+def agent_at(st: State) -> int | None:
+    """What the agent walked to last: walking clears the character's CLOSE edges and adds the target
+    first, so it is the first object it is close to (body parts and held objects aside)."""
+    held = set(st.held())
+    for node in st.targets(st.char, "CLOSE"):
+        if node != st.char and node not in held and "BODY_PART" not in st.props(node):
+            return node
+    return None
+
+
+def _not_close_detail(st: State, x: int) -> str:
+    at, here, there = agent_at(st), st.room_of(st.char), st.room_of(x)
+    elsewhere = there is not None and there != here
+    room = f" in {short_name(st, here)}" if here is not None else " in no room"
+    where = f"at {short_name(st, at)}{room if elsewhere else ''}" if at is not None else room.lstrip()
+    text = f"the agent is {where}, not close to {short_name(st, x)}"
+    return text + (f", which is in {short_name(st, there)}" if elsewhere else "")
+
+
+def _hands_detail(st: State) -> str:
+    held = st.held()
+    if not held:
+        return "both hands are empty"
+    return f"both hands hold: {_names(st, held)}" if len(held) > 1 else f"one hand holds: {_names(st, held)}"
+
+
+def _closed_detail(st: State, x: int) -> str | None:
+    opened = st.opened if UNITY in st.options else ()
+    closed = [p for p in st.targets(x, "INSIDE")
+              if not st.is_room(p) and "CLOSED" in st.states(p) and p not in opened]
+    return "; ".join(f"{short_name(st, x)} is inside {short_name(st, p)}, which is CLOSED: open "
+                     f"{short_name(st, p)} first" for p in closed) or None
+
+
+def _atom_detail(st: State, atom: tuple) -> str | None:
+    kind = atom[0]
+    if kind == "CLOSE":
+        return _not_close_detail(st, atom[1])
+    if kind in ("HANDS_EMPTY", "HOLDS_ANY"):
+        return _hands_detail(st)
+    if kind == "HOLDS":
+        return f"{_hands_detail(st)}; {short_name(st, atom[1])} is {placement(st, atom[1])}"
+    if kind == "OPEN":
+        return _closed_detail(st, atom[1])
+    if kind in ("STANDING", "LYING"):
+        posture = sorted(st.states(st.char) & {"SITTING", "LYING"})
+        return f"the agent is {', '.join(posture) or 'standing'}"
+    if kind == "FACING":
+        facing = list(st.targets(st.char, "FACING"))
+        return f"the agent faces {_names(st, facing) if facing else 'nothing'}"
+    if kind == "ON_CHAR":
+        return f"{short_name(st, atom[1])} is not worn by the agent"
+    return None
+
+
+def _object_detail(st: State, x: int, kind: str) -> str | None:
+    """The acted-on object's side of a check without atoms: for an affordance (A) its properties,
+    else its states."""
+    name, states = short_name(st, x), sorted(st.states(x))
+    if st.holding(x):
+        return _hands_detail(st)
+    if st.is_room(x):
+        return f"{name} is a room"
+    if "CLOSED" in states and "CAN_OPEN" in st.props(x):
+        return f"{name} is CLOSED: open {name} first"
+    if kind == "A":
+        return f"{name} has properties {', '.join(sorted(st.props(x))) or 'none'}"
+    return f"{name} is {', '.join(states)}" if states else None
+
+
+def failure_detail(st: State, fail: Fail, ids) -> str | None:
+    """A short sentence of context for a failed check, read in the state where it failed: the closed
+    container, what the hands hold, where the agent is. From the check's missing precondition atoms
+    where it has them, else the object acted on (a two-argument action's target): its properties for
+    an affordance, else its states."""
+    parts = [text for text in (_atom_detail(st, atom) for atom in fail.pre) if text]
+    if not parts and ids:
+        parts = [text for text in [_object_detail(st, ids[-1], fail.kind)] if text]
+    return "; ".join(parts) or None

@@ -29,7 +29,9 @@ Everything else measures plans with this module. It knows nothing of LLMs or fil
   `name_mismatches`), `affordance`, `missing_step`,
   `wrong_order` (a missing precondition that held in some earlier state, the initial one included),
   `additional_step`. Messages are VirtualHome's, with its ` when executing "[GRAB] <tea> (2000) [2]"`
-  suffix (k = 1-based plan line).
+  suffix (k = 1-based plan line); `Execution.detail` adds what they lack (the closed container, the
+  hands' contents, the agent's place: `rules.failure_detail`). An `observer` (tracing.py's) is told
+  about each line run and reads the state after it: `mldt trace` is built on it.
 * Goals are LID dicts (`inside_pancake_158: 1`, `on_plate_123: 2`, `closed_158: 1`, `turnon_158: 1`,
   and `offon_`, `offinside_`, `holds_`, `close_`, `sit_`, `open_`, `turnoff_`), counted as MLDT's
   `check_progress` does: class-level, over any instance, pre-existing placements included. A class
@@ -515,6 +517,16 @@ class Execution:
     skipped: list[tuple[int, str, str]] = field(default_factory=list)
     name_mismatches: list[tuple[int, str, int, str]] = field(default_factory=list)
     _state: State | None = field(default=None, repr=False, compare=False)
+    _why: tuple | None = field(default=None, repr=False, compare=False)    # (Step | None, Fail | None)
+
+    @property
+    def detail(self) -> str | None:
+        """Context for the failing step that VirtualHome's message lacks (`plate(80) is inside
+        cabinet(51), which is CLOSED: ...`), read in the state where it failed; None when nothing
+        failed or there is nothing to add. Worded on demand, so that executing costs nothing more."""
+        if self.failed_step is None or self._why is None:
+            return None
+        return _detail(self._state, self.rules, *self._why)
 
     def final_graph(self) -> dict:
         """The VirtualHome JSON of the state where execution stopped."""
@@ -537,7 +549,7 @@ def _state_graph(st: State) -> dict:
 
 def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rules: str = "mldt",
             stop_at_goal: bool = True, max_steps: int | None = MAX_EPISODE_LENGTH,
-            options: Iterable[str] | None = None) -> Execution:
+            options: Iterable[str] | None = None, observer=None) -> Execution:
     """Run `plan` (script lines or Steps) on `scene` under `rules`; never mutates `scene`.
 
     `options` (names in rules.OPTIONS) replaces the rule set's DEFAULT_OPTIONS: `vh` with VH_FIXES has
@@ -547,6 +559,11 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     `steps_run` counts the plan lines run (a skipped `additional_step` line counts; a fatal line does
     not). Without `stop_at_goal`, success means the goal holds in the final state (EAI's scoring);
     with it, the goal holding after any step (or before the first). Lines past `max_steps` never run.
+
+    `observer` (tracing.py's) is told `start(state)` before the first line and `step(index, line,
+    step, failure, state)` after each line run: `step` the parsed Step (or a ScriptError), `failure`
+    None or (error type, message), `state` the rules.State after the line (a failed line leaves it
+    unchanged). It must only read the state.
     """
     if rules not in RULE_SETS:
         raise ValueError(f"unknown rule set {rules!r}; choose one of {', '.join(RULE_SETS)}")
@@ -561,14 +578,18 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     skipped: list = []
     mismatches: list = []
     reached = keys is not None and stop_at_goal and _met(st, keys)
-    failed = error_type = message = None
+    failed = error_type = message = why = None
     steps_run = 0
+    if observer is not None:
+        observer.start(st)
     if not reached:
         limit = len(plan) if max_steps is None else min(len(plan), max_steps)
         for i in range(limit):
             fail = _run_line(st, plan[i], i, mldt, done, mismatches)
+            if observer is not None:
+                _observe(observer, i, plan[i], fail, st)
             if fail is not None:
-                etype, text = fail
+                etype, text, *why = fail
                 if etype == "additional_step" and not mldt:
                     skipped.append((i, etype, text))
                     steps_run = i + 1
@@ -585,31 +606,39 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     return Execution(executable=failed is None, success=bool(reached), steps_run=steps_run,
                      failed_step=failed, error_type=error_type, message=message, goal_status=status,
                      gcr=goal_recall(status), unmet=[k for k, (m, n) in status.items() if m < n],
-                     rules=rules, skipped=skipped, name_mismatches=mismatches, _state=st)
+                     rules=rules, skipped=skipped, name_mismatches=mismatches, _state=st,
+                     _why=tuple(why) if why else None)
+
+
+def _observe(observer, i: int, line, fail: tuple | None, st: State) -> None:
+    step = line if isinstance(line, Step) else parse_line(line)
+    observer.step(i, line, step, None if fail is None else fail[:2], st)
 
 
 def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list | None = None
-              ) -> tuple[str, str] | None:
-    """Run one plan line on `st`; return (error type, message) on failure, None on success. Under
-    UNITY a name that is not the id's class is looked up by id alone (as the paper's code and Unity
-    do) and noted in `mismatches`."""
+              ) -> tuple[str, str, Step | None, rules.Fail | None] | None:
+    """Run one plan line on `st`; None on success, else (error type, message, the parsed Step or
+    None, the failed check's rules.Fail or None), the last two for `Execution.detail`. Under UNITY a
+    name that is not the id's class is looked up by id alone (as the paper's code and Unity do) and
+    noted in `mismatches`."""
     step = line if isinstance(line, Step) else parse_line(line)
     if isinstance(step, ScriptError):
-        return step.error_type, f'{step.message} when executing "{str(line).strip()}"'
+        return step.error_type, f'{step.message} when executing "{str(line).strip()}"', None, None
     action = step.action
     if (mldt and action not in MLDT_ACTIONS) or action in UNSUPPORTED:
         why = f'Unknown action "{action.upper()}"' if mldt else f"Execution of {action.upper()} is not supported"
-        return "unknown_action", f'{why} when executing "{_render(step, i + 1)}"'
+        return "unknown_action", f'{why} when executing "{_render(step, i + 1)}"', step, None
     scene = st.scene
     ids = []
     for name, nid in step.args:
         cls = scene._class.get(nid)
         if cls is None:
-            return "unknown_object", f'<{name}> ({nid}) cannot be found when executing "{_render(step, i + 1)}"'
-        if cls != name and cls.lower().replace("_", "") != name.replace("_", ""):
+            return ("unknown_object", f'<{name}> ({nid}) cannot be found when executing "{_render(step, i + 1)}"',
+                    step, None)
+        if cls != name and cls.lower().replace("_", "") != name.replace("_", ""):    # _same_name, inline
             if UNITY not in st.options:
                 return "unknown_object", (f"<{name}> ({nid}) cannot be found: node {nid} is <{cls}> "
-                                          f'when executing "{_render(step, i + 1)}"')
+                                          f'when executing "{_render(step, i + 1)}"'), step, None
             if mismatches is not None:
                 mismatches.append((i, name, nid, cls))
         ids.append(nid)
@@ -621,7 +650,33 @@ def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list 
     etype = _EAI_TYPE[fail.kind]
     if fail.kind == "M" and fail.pre and _held_before(st, done, fail.pre, mldt):
         etype = "wrong_order"
-    return etype, f'{fail.text} when executing "{_render(step, i + 1)}"'
+    return etype, f'{fail.text} when executing "{_render(step, i + 1)}"', step, fail
+
+
+def _detail(st: State, rules_name: str, step: Step | None, fail: rules.Fail | None) -> str | None:
+    """Execution.detail: the failed check's context (rules.failure_detail), or for a step that never
+    reached a check, the ids its object's name has in the scene, or the actions the rules know."""
+    if step is None:
+        return None
+    if fail is not None:
+        return rules.failure_detail(st, fail, [nid for _, nid in step.args])
+    scene = st.scene
+    for name, nid in step.args:
+        cls = scene._class.get(nid)
+        if cls is None or (not _same_name(cls, name) and UNITY not in st.options):
+            same = [n for n in scene.node_ids() if _same_name(scene._class[n], name)]
+            there = f"node {nid} is {rules.short_name(st, nid)}" if cls else f"no node has id {nid}"
+            shown = ", ".join(map(str, same[:8])) + (", ..." if len(same) > 8 else "")
+            return f"{there}; " + (f"the scene's {name} ids: {shown}" if same else f"the scene has no {name}")
+    if rules_name == "mldt" and step.action not in MLDT_ACTIONS:
+        return f"the mldt rules run only {', '.join(sorted(MLDT_ACTIONS))}"
+    return None
+
+
+def _same_name(cls: str, name: str) -> bool:
+    """_run_line's test of a step's object name against the id's class (written inline there: it runs
+    for every argument of every step)."""
+    return cls == name or cls.lower().replace("_", "") == name.replace("_", "")
 
 
 def _held_before(now: State, done: list, pre: tuple, mldt: bool) -> bool:

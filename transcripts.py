@@ -22,7 +22,7 @@ from typing import Mapping, Sequence
 
 import fetch
 import runaway
-from llm import (Backend, Completion, PromptTooLong, TranscriptError, TranscriptMissing, Until, _ask, canonical_json,
+from llm import (Backend, Completion, LlamaBackend, PromptTooLong, TranscriptError, TranscriptMissing, Until, _ask, canonical_json,
                  cut_when_decided, transcript_key)
 
 # Each record is its own gzip member, so `zcat FILE` prints JSON lines. The member's FEXTRA field
@@ -287,6 +287,46 @@ class TranscriptStore:
         self._append(b"c", bytes.fromhex(key), record)
 
 
+ANSWER_FIELDS = ("text", "finish_reason", "error")     # what two machines must agree on (not the seconds)
+
+
+def merge_stores(out: str | os.PathLike, inputs: Sequence[str | os.PathLike]) -> TranscriptStore:
+    """Join transcript stores (one per machine of a sharded run, say) into a new store at `out`: every
+    identity and completion, each once, in the order of `inputs` and of their records. A key two stores
+    answer differently (text, finish reason or error) is a TranscriptError naming it: those machines
+    computed otherwise (another llama.cpp build, CPU or model file). Written beside `out` and renamed
+    into place, so a merge cut short leaves no store."""
+    out = Path(out)
+    if out.exists():
+        raise TranscriptError(f"{out} exists; merge into a new file")
+    stores = [TranscriptStore(path) for path in inputs]
+    for store in stores:
+        if not store.path.is_file():
+            raise TranscriptError(f"{store.path}: no such transcript file")
+        store.verify()
+    tmp = out.with_name(f".{out.name}.merging")
+    tmp.unlink(missing_ok=True)
+    merged, first = TranscriptStore(tmp), {}
+    try:
+        for store in stores:
+            for identity in store.identities().values():
+                merged.add_identity(identity)
+            for key in store.keys():
+                record = store.get(key)
+                if key in first:
+                    theirs = merged.get(key)
+                    if any(theirs.get(f) != record.get(f) for f in ANSWER_FIELDS):
+                        raise TranscriptError(f"{store.path} and {first[key]} answer key {key} differently: the "
+                                              "machines computed otherwise (docs/protocol.md); nothing was written")
+                    continue
+                first[key] = store.path
+                merged._append(b"c", bytes.fromhex(key), record)
+        os.replace(tmp, out)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return TranscriptStore(out)
+
+
 def _lock(fd: int) -> None:
     try:
         import fcntl
@@ -340,6 +380,37 @@ class RecordingBackend(Backend):
         self.inner.close()
 
 
+STOPPING_KINDS = ("llama.cpp", "openai-http")      # the backends with the runaway stop, on by default
+
+
+def _live_defaults() -> dict:
+    """The identity fields llm.LlamaBackend takes by default (a live run's, where a flag gives none)."""
+    import inspect
+    parameters = inspect.signature(LlamaBackend).parameters
+    return {name: parameters[name].default for name in
+            ("n_ctx", "temperature", "top_k", "top_p", "min_p", "repeat_penalty", "penalty_last_n", "seed")}
+
+
+def as_live(identities: Sequence[Mapping], match: Mapping, loop: bool | str) -> list[dict]:
+    """Of recorded identities, those a live run given the settings `match` and `loop_stop=loop` would
+    have (each other setting at llm.LlamaBackend's default, where any is), with the runaway stop it would
+    run (True: the model's rule, fetch.ModelFile.loop_stop), which a replay derives from full completions
+    (ReplayBackend._derived); one each. Where none is at the defaults, all of them, so a store recorded
+    with other settings still replays."""
+    defaults = {k: v for k, v in _live_defaults().items() if k not in match}
+    at_defaults = [i for i in identities if i.get("kind") != "llama.cpp" or
+                   all(i.get(k, v) == v for k, v in defaults.items())]
+    live = {}
+    for ident in at_defaults or identities:
+        registered = next((m for m in fetch.MODELS.values() if m.sha256 == ident.get("model_sha256")), None)
+        rule = (registered.loop_stop if registered else runaway.RULE) if loop is True else loop or None
+        if ident.get("kind") not in STOPPING_KINDS:
+            rule = ident.get("loop_stop")
+        wanted = {k: v for k, v in ident.items() if k != "loop_stop"} | ({"loop_stop": rule} if rule else {})
+        live.setdefault(canonical_json(wanted), wanted)
+    return list(live.values())
+
+
 class ReplayBackend(Backend):
     """Answers from recorded completions; a missing one is an error unless `fallback` answers it.
 
@@ -365,13 +436,19 @@ class ReplayBackend(Backend):
             if isinstance(match.get(field), (str, os.PathLike)):
                 value = str(match[field])
                 match[field] = fetch.MODELS[value].filename if value in fetch.MODELS else Path(value).name
-        fits = [ident for ident in known.values() if all(ident.get(k) == v for k, v in match.items())]
+        loop = match.pop("loop_stop", True)
+        fits = [ident for ident in known.values() if all(ident.get(k) == v for k, v in match.items())
+                and (loop is not False or "loop_stop" not in ident)]
+        fits = as_live(fits, match, loop)      # the one a live run with these settings would have
         if len(fits) == 1:
             return fits[0]
         listing = "\n".join("  " + json.dumps(ident, sort_keys=True) for ident in known.values())
-        raise TranscriptError(f"{self.store.path}: {len(fits)} recorded backends match {match or 'no filter'}; "
-                              f"pass settings that pick exactly one (e.g. model=..., repeat_penalty=...). "
-                              f"Recorded:\n{listing}")
+        fields = sorted({k for ident in fits for k in ident if len({json.dumps(i.get(k)) for i in fits}) > 1})
+        differ = "; ".join(f"{k}: " + ", ".join(sorted({json.dumps(i.get(k)) for i in fits})) for k in fields)
+        raise TranscriptError(f"{self.store.path}: {len(fits)} recorded backends match {match or 'no filter'}"
+                              + (f"; they differ in {differ}: pass one of these settings (--set NAME=VALUE)"
+                                 if fields else "; pass settings that pick exactly one (e.g. model=..., "
+                                 "repeat_penalty=...)") + f". Recorded:\n{listing}")
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         key = self.key(prompt, max_tokens, stop, grammar, until)

@@ -10,14 +10,18 @@ import argparse
 import contextlib
 import json
 import random
+import shutil
+import struct
 import subprocess
 import sys
 import textwrap
+import zlib
 from pathlib import Path
 
 import pytest
 
 import fetch
+import course
 import grade
 import llm
 import mldt
@@ -82,7 +86,7 @@ needs_model = pytest.mark.skipif(fetch.verify(MODEL) is not None, reason="defaul
 
 def mldt_cli(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="mldt")
-    grade.register(parser.add_subparsers())
+    course.register(parser.add_subparsers())
     args = parser.parse_args(argv)
     return args.run(args)
 
@@ -356,3 +360,46 @@ def transcript_store(tmp_path: Path, identity: dict, entries) -> "transcripts.Tr
         key = llm.transcript_key(identity, prompt, 64, (), None, until)
         store.add(key, ident_id, prompt, 64, (), None, llm.Completion(text, 3, 40, 1.5, reason, key))
     return store
+
+
+# --- a real browser, for the pages (report.html, mldt trace --html) ------------------------------
+
+def png_pixels(data: bytes) -> tuple[int, int, int, list[bytes]]:
+    """Decode an 8-bit RGB/RGBA PNG (what Chromium writes): width, height, channels, rows."""
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, idat, header = 8, b"", None
+    while pos < len(data):
+        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
+        chunk = data[pos + 8:pos + 8 + length]
+        if kind == b"IHDR":
+            header = struct.unpack(">IIBBBBB", chunk)
+        elif kind == b"IDAT":
+            idat += chunk
+        pos += 12 + length
+    width, height, depth, color = header[:4]
+    assert depth == 8 and color in (2, 6)
+    channels = 3 if color == 2 else 4
+    raw, stride, rows, previous = zlib.decompress(idat), width * channels, [], bytearray(width * channels)
+    for y in range(height):
+        kind, line = raw[y * (stride + 1)], bytearray(raw[y * (stride + 1) + 1:(y + 1) * (stride + 1)])
+        for i in range(stride):
+            a = line[i - channels] if i >= channels else 0
+            b, c = previous[i], previous[i - channels] if i >= channels else 0
+            if kind == 1:
+                line[i] = (line[i] + a) & 255
+            elif kind == 2:
+                line[i] = (line[i] + b) & 255
+            elif kind == 3:
+                line[i] = (line[i] + (a + b) // 2) & 255
+            elif kind == 4:
+                p = a + b - c
+                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
+                line[i] = (line[i] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 255
+        rows.append(bytes(line))
+        previous = line
+    return width, height, channels, rows
+
+
+def chromium() -> str | None:
+    return next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")
+                 if shutil.which(n)), None)

@@ -105,9 +105,13 @@ def test_the_checker_finds_missing_files_and_headings(tmp_path):
         "page.md:9: other.md#twice-2 (no heading #twice-2 in other.md)"]
 
 
-def test_the_grading_example_plugin_is_the_file_the_tests_run():
-    page = (ROOT / "docs" / "grading.md").read_text(encoding="utf-8")
-    blocks = re.findall(r"```python\n(.*?)```", page, flags=re.S)
-    example = next(block for block in blocks if "class MyPlanner" in block)
-    fixture = (ROOT / "tests" / "fixtures" / "grade" / "example_planner.py").read_text(encoding="utf-8")
-    assert fixture.split('"""\n', 2)[-1] == example
+def python_block(page: str, marker: str) -> str:
+    blocks = re.findall(r"```python\n(.*?)```", (ROOT / "docs" / page).read_text(encoding="utf-8"), flags=re.S)
+    return next(block for block in blocks if marker in block)
+
+
+@pytest.mark.parametrize("marker, path", [("MAX_TOKENS", "tests/fixtures/grade/example_planner.py"),
+                                          ("class RulePlanner", "examples/rule_planner.py")])
+def test_the_students_example_plugins_are_the_files_the_tests_run(marker, path):
+    source = (ROOT / path).read_text(encoding="utf-8")
+    assert source.split('"""\n', 1)[1] == python_block("students.md", marker)

@@ -298,3 +298,20 @@ def test_a_run_directory_in_use_by_another_process_is_refused(tmp_path):
     with held_lock(tmp_path), pytest.raises(evaluate.RunError, match="in use by another running evaluation"):
         evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)
     assert len(evaluate.run(TASKS, mldt.make_planner("oracle"), None, tmp_path, SETTINGS, progress=False)) == 6
+
+
+def test_a_run_of_record_schema_1_still_loads_and_resumes(tmp_path):
+    """Schema 2 added `detail` beside `message`: a run written before (manifest and records of schema
+    1, without `detail`) loads, is counted, and resumes, its new records of schema 2."""
+    planner = mldt.make_planner("oracle")
+    evaluate.run(TASKS[:2], planner, None, tmp_path, SETTINGS, progress=False)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    (tmp_path / "manifest.json").write_text(json.dumps({**manifest, "schema": 1}))
+    old = [json.loads(line) for line in (tmp_path / "records.jsonl").read_text().splitlines()]
+    (tmp_path / "records.jsonl").write_text("".join(
+        json.dumps({**{k: v for k, v in r.items() if k != "detail"}, "schema": 1}) + "\n" for r in old))
+    assert [r["schema"] for r in evaluate.load_run(tmp_path)[1]] == [1, 1]
+    records = evaluate.run(TASKS, planner, None, tmp_path, SETTINGS, progress=False)
+    assert [r["schema"] for r in records] == [1, 1] + [evaluate.RECORD_SCHEMA] * (len(TASKS) - 2)
+    assert evaluate.RECORD_SCHEMA == 2 and "detail" not in records[0] and records[-1]["detail"] is None
+    assert metrics.metrics(records)["n"] == len(TASKS)

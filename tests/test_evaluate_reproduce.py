@@ -10,8 +10,9 @@ import pytest
 import cli
 import evaluate
 import kit
-import transcripts
+import report
 import reproduce
+import transcripts
 from conftest import TASKS, reference_backend
 from conftest import needs_model
 
@@ -151,8 +152,9 @@ def test_report_command_refuses_a_damaged_run_with_a_message(shipped, tmp_path, 
     assert not (tmp_path / "rep").exists()
 
 
-def test_report_command_builds_the_page_from_run_dirs(shipped, tmp_path, capsys):
+def test_report_command_builds_the_page_from_run_dirs(shipped, tmp_path, capsys, monkeypatch):
     root, dirs, *_ = shipped
+    monkeypatch.setattr(report, "run_tasks", load)       # the runs' records are of the tiny tasks
     args = parser().parse_args(["report", "--runs", str(root / "live"), "--out", str(tmp_path / "rep")])
     assert args.run(args) == 0
     assert "report:" in capsys.readouterr().out
@@ -346,3 +348,17 @@ def test_two_live_runs_of_one_row_on_other_sets_share_its_store_and_ship_as_one(
     assert len(live.calls) == made == len(set(live.calls))
     shipped = sorted(p.name for p in reproduce.ship(tmp_path / "live", tmp_path / "transcripts"))
     assert shipped == ["indistribution.manifest.json", "longtasks.manifest.json"]
+
+
+def test_a_live_rerun_runs_one_shard_of_each_row_into_its_own_directory(tmp_path):
+    """`make reproduce LIVE=1 SHARD=I/N`: shard 2 of 2 of each row, in `<run>-shard2of2/`, never shipped
+    as a finished row."""
+    live = reference_backend(load("indistribution"))
+    dirs = reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live, load=load,
+                              progress=False, transcripts=tmp_path / "transcripts", datasets=("indistribution",),
+                              shard=(2, 2))
+    assert [d.parent.name for d in dirs] == ["embodied-smollm2-135m-n0-shard2of2"]
+    manifest, records = evaluate.load_run(dirs[0])
+    assert manifest["settings"]["shard"] == "2/2"
+    assert [r["task_id"] for r in records] == [t.task_id for t in load("indistribution")][1::2]
+    assert reproduce.ship(tmp_path / "live", tmp_path / "transcripts") == []

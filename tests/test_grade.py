@@ -106,6 +106,29 @@ def test_mistakes_give_the_first_failing_step_and_its_error(tasks):
     assert "failed at step 2 of 2" in md and "missing\\_step" in md
 
 
+def test_the_feedback_gives_each_failure_its_context_and_unmet_goals_in_the_prompts_form(tasks):
+    """Problems 5 and 6 of issue 47: the message says what failed, `detail` what the state was; unmet
+    goals are written as the prompt writes them, with met/required."""
+    report = graded(tasks, "mistakes.jsonl")
+    recs = by_id(report)
+    assert recs["kitchen-1"]["detail"] == ("plate(20) is inside kitchencabinet(11), which is CLOSED: "
+                                           "open kitchencabinet(11) first")
+    assert recs["kitchen-2"]["detail"] == "microwave(12) is CLOSED: open microwave(12) first"
+    assert recs["long-1"]["detail"] is None                    # a parse error: nothing to add
+    assert recs["kitchen-2"]["goal_labels"]["inside_cupcake_12"] == "inside_cupcake_microwave(id:12)"
+    rows = {line.split(" | ")[0].lstrip("| "): line for line in grade.render_markdown(report).splitlines()
+            if line.startswith("| ") and " | world" not in line}
+    assert "open kitchencabinet(11) first" in rows["kitchen-1"]
+    assert rows["kitchen-2"].endswith("| inside\\_cupcake\\_microwave(id:12): 0/1, turnon\\_microwave(id:12): 0/1 |")
+    assert "(0/1)" not in grade.render_markdown(report)
+
+
+def test_an_empty_plan_is_called_an_empty_plan(tasks):
+    md = grade.render_markdown(graded(tasks, "empty_plans.jsonl"))
+    assert md.count("| empty plan: no steps to run |") == 4
+    assert "executable, goal not reached" not in md
+
+
 def test_malformed_lines_are_reported_and_the_rest_graded(tasks):
     report = graded(tasks, "malformed.jsonl")           # CRLF line endings throughout
     problems = [(p["line"], p["code"], p["task_id"]) for p in report["problems"]]
@@ -194,7 +217,7 @@ def test_a_grade_record_is_the_record_mldt_eval_writes(tasks):
     for name, method in (("mistakes.jsonl", None), ("react_outputs.jsonl", "react"), ("empty.jsonl", None)):
         for task, rec in zip(tasks, graded(tasks, name, method)["tasks"]):
             run = evaluate.comparable(evaluate.run_task(task, Fixed(rec["plan"], rec["dropped"]), None))
-            given = {k: rec.pop(k) for k in ("status", "line", "kind", "cut_lines")}
+            given = {k: rec.pop(k) for k in ("status", "line", "kind", "cut_lines", "goal_labels")}
             assert set(rec) == set(run), (name, task.task_id)
             if given["status"] == "graded":
                 assert rec == run, (name, task.task_id)
@@ -273,7 +296,10 @@ def test_folder_leaderboard(tasks, tmp_path):
     written = sorted(p.name for p in out.iterdir())
     assert "leaderboard.md" in written and "perfect.grade.json" in written and "perfect.grade.md" in written
     table = list(csv.reader(io.StringIO((out / "leaderboard.csv").read_text(encoding="utf-8"))))
-    assert table[0] == list(grade.LEADERBOARD_COLUMNS)
+    columns = list(grade.LEADERBOARD_COLUMNS)
+    sets = ("indistribution", "noveltasks", "longtasks")            # the gradebook's per-set columns follow
+    assert table[0] == columns + [f"{d}_{k}" for d in sets for k in ("sr", "exe", "gcr")]
+    assert table[1][:3] == ["1", "perfect.jsonl", "100.00"] and table[1][len(columns):] == ["100.00"] * 9
     assert table[5][1] == "'=HYPERLINK(1)<b>x.jsonl"      # a spreadsheet will not run it
     page = (out / "leaderboard.html").read_text(encoding="utf-8")
     assert "&lt;b&gt;x.jsonl" in page and "<b>x" not in page

@@ -46,7 +46,7 @@ def test_grade_a_folder_prints_the_leaderboard(tasks, tmp_path, capsys):
     assert board.index("bob.jsonl") < board.index("carol.jsonl")
     assert "| 1 | bob.jsonl | 10.00 | 10.00 |" in board and "| 2 | carol.jsonl | 0.00 | 100.00 |" in board
     assert sorted(p.name for p in (folder / "grades").iterdir()) == [
-        "bob.grade.json", "bob.grade.md", "carol.grade.json", "carol.grade.md",
+        "bob.grade.html", "bob.grade.json", "bob.grade.md", "carol.grade.html", "carol.grade.json", "carol.grade.md",
         "leaderboard.csv", "leaderboard.html", "leaderboard.md"]
 
 

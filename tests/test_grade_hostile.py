@@ -147,4 +147,4 @@ def test_unknown_ids_get_suggestions_for_the_first_ones_only(tasks, tmp_path):
     hinted = ["did you mean" in p["message"] for p in problems]
     assert hinted == [True] * 20 + [False] * 10
     assert f"did you mean {tasks[0].task_id!r}" in problems[0]["message"]
-    assert all(re.search(r"is not in the dataset graded; ignored$", p["message"]) for p in problems[-10:])
+    assert all(re.search(r"is not among the tasks graded; ignored$", p["message"]) for p in problems[-10:])

@@ -1,19 +1,15 @@
 """Tests of llm.py: keys, the scripted backend, the transcript store (kill safety included), the
-llama.cpp backend on the real default model (adapters, penalty, grammar, errors), and the HTTP backend
-against a real llama_cpp.server plus a small stub server for the error paths it cannot produce."""
+llama.cpp backend on the real default model (adapters, penalty, grammar, errors); the HTTP backend's
+are in test_http.py."""
 from __future__ import annotations
 
 import gzip
-import http.server
 import json
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
-import threading
 import time
-import urllib.request
 import warnings
 from pathlib import Path
 
@@ -24,15 +20,11 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import backends  # noqa: E402
-import evaluate  # noqa: E402
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
 import llm  # noqa: E402
 import transcripts  # noqa: E402
-import llm_http  # noqa: E402
-import mldt  # noqa: E402
-import shards  # noqa: E402
-from conftest import MODEL, SETTINGS, TASKS, needs_model  # noqa: E402
+from conftest import MODEL, needs_model  # noqa: E402
 
 N_CTX = 2048
 
@@ -168,6 +160,24 @@ def test_replay_picks_among_recorded_backends(tmp_path):
     assert backends.open_backend(f"replay:{path}", seed=1).identity() == {"kind": "scripted", "seed": 1}
     with pytest.raises(llm.TranscriptError, match="no recorded completions"):
         backends.open_backend(f"replay:{tmp_path / 'absent.jsonl.gz'}")
+
+
+def test_a_replay_takes_the_identity_a_live_run_with_the_same_settings_would_have(tmp_path):
+    """A store holding a row with the runaway stop and without it, and one at repeat_penalty 1.1: no
+    setting picks the live default (1.0, the stop on); a remaining choice names the settings that differ."""
+    store = transcripts.TranscriptStore(tmp_path / "t.jsonl.gz")
+    base = {"kind": "llama.cpp", "model": "m.gguf", "model_sha256": "d" * 64, "repeat_penalty": 1.0, "seed": 0}
+    for ident in (base, {**base, "loop_stop": "loop-v1"}, {**base, "repeat_penalty": 1.1}):
+        store.add_identity(ident)
+    assert backends.open_backend(f"replay:{store.path}").identity() == {**base, "loop_stop": "loop-v1"}
+    assert backends.open_backend(f"replay:{store.path}", loop_stop=False).identity() == base
+    assert backends.open_backend(f"replay:{store.path}", repeat_penalty=1.1).identity() == \
+        {**base, "repeat_penalty": 1.1, "loop_stop": "loop-v1"}
+    assert backends.open_backend(f"replay:{store.path}", loop_stop="loop-v2").identity() == {**base, "loop_stop": "loop-v2"}
+    store.add_identity({**base, "model": "n.gguf"})
+    with pytest.raises(llm.TranscriptError, match="2 recorded backends match .*they differ in model: \"m.gguf\", "
+                                                  "\"n.gguf\": pass one of these settings"):
+        backends.open_backend(f"replay:{store.path}")
 
 
 def test_a_cut_at_any_byte_keeps_every_whole_record(tmp_path):
@@ -349,176 +359,6 @@ def test_recorded_llama_completions_replay_without_the_model(backend, tmp_path):
     replay = backends.open_backend(f"replay:{path}", model="smollm2-135m")
     assert replay.identity() == backend.identity()
     assert replay.complete(PROMPT, 6, ["\n\n"]) == live
-
-
-# ----------------------------------------------------------------------------------------------------
-# HTTP: a real llama_cpp.server, then a stub for the error paths
-
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
-@pytest.fixture(scope="module")
-def server_url():
-    if fetch.verify(MODEL) is not None:
-        pytest.skip("default model missing: run `make model`")
-    port = _free_port()
-    cmd = [sys.executable, "-m", "llama_cpp.server", "--model", str(MODEL.path), "--host", "127.0.0.1",
-           "--port", str(port), "--n_ctx", str(N_CTX), "--n_threads", "1", "--n_threads_batch", "1", "--verbose", "False"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    url = f"http://127.0.0.1:{port}/v1"
-    try:
-        deadline = time.monotonic() + 120
-        while True:
-            try:
-                urllib.request.urlopen(f"{url}/models", timeout=2).read()
-                break
-            except OSError:
-                if proc.poll() is not None or time.monotonic() > deadline:
-                    pytest.fail(f"llama_cpp.server did not start: {proc.stderr.read().decode()[-2000:]}")
-                time.sleep(0.3)
-        yield url
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=20)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-@needs_model
-def test_http_completions_match_the_local_backend(server_url, backend):
-    remote = backends.open_backend(server_url, repeat_penalty=1.0)
-    answer = remote.complete(PROMPT, 10)
-    local = backend.complete(PROMPT, 10)
-    assert (answer.text, answer.tokens_in, answer.tokens_out, answer.finish_reason) == \
-        (local.text, local.tokens_in, local.tokens_out, "length")
-    assert remote.identity()["kind"] == "openai-http" and answer.key == remote.key(PROMPT, 10)
-
-
-@needs_model
-def test_parallel_requests_and_shards_over_http_give_the_sequential_records(server_url, tmp_path):
-    """Against the real llama_cpp.server: two shards, each with 3 requests in flight, merge into the
-    records of one sequential run."""
-    remote = backends.open_backend(server_url, repeat_penalty=1.0)
-    planner = mldt.make_planner("embodied", max_tokens=24)
-    whole = evaluate.run(TASKS, planner, remote, tmp_path / "whole", SETTINGS, progress=False)
-    for part in (1, 2):
-        evaluate.run(evaluate.shard_tasks(TASKS, (part, 2)), planner, remote, tmp_path / f"part{part}",
-                     {**SETTINGS, "shard": f"{part}/2"}, progress=False, parallel=3)
-    merged = shards.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
-    assert [evaluate.comparable(r) for r in merged] == \
-        [evaluate.comparable(r) for r in sorted(whole, key=lambda r: r["task_id"])]
-    assert all(r["outputs"] and r["outputs"][0]["tokens_out"] > 0 for r in merged)
-
-
-@needs_model
-def test_http_chat_sends_one_user_message(server_url):
-    chat = backends.open_backend(server_url, api="chat", repeat_penalty=1.0)
-    answer = chat.complete("Say hello.", 6)
-    assert answer.text.strip() and answer.tokens_out <= 6
-    assert answer.tokens_in > 4                      # the chat template wraps the message
-
-
-@needs_model
-def test_http_prompt_too_long_and_a_wrong_path_from_the_real_server(server_url):
-    remote = backends.open_backend(server_url, repeat_penalty=1.0, retries=0)
-    with pytest.raises(llm.PromptTooLong, match="does not fit"):
-        remote.complete("walk to the kitchen and open the fridge. " * 400, 4)     # over 2,048 tokens
-    with pytest.raises(llm.LLMError, match="HTTP 404: check the server URL"):
-        backends.open_backend(server_url.rsplit("/", 1)[0] + "/nowhere", retries=0).complete("p", 4)
-
-
-class _Stub(http.server.BaseHTTPRequestHandler):
-    script: list[tuple[int, dict]] = []              # (status, body) answers, in order
-    seen: list[dict] = []
-
-    def do_POST(self):
-        body = json.loads(self.rfile.read(int(self.headers["Content-Length"])))
-        type(self).seen.append({"path": self.path, "auth": self.headers.get("Authorization"), "body": body})
-        status, answer = type(self).script.pop(0)
-        raw = json.dumps(answer).encode()
-        self.send_response(status)
-        if status == 429:
-            self.send_header("Retry-After", "0")
-        self.send_header("Content-Type", "application/json")
-        self.send_header("Content-Length", str(len(raw)))
-        self.end_headers()
-        self.wfile.write(raw)
-
-    def log_message(self, *args):
-        pass
-
-
-@pytest.fixture()
-def stub():
-    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Stub)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
-    thread.start()
-    _Stub.script, _Stub.seen = [], []
-    try:
-        yield f"http://127.0.0.1:{server.server_address[1]}"
-    finally:
-        server.shutdown()
-        server.server_close()
-
-
-OK = {"choices": [{"text": "walk", "finish_reason": "stop"}], "usage": {"prompt_tokens": 3, "completion_tokens": 1}}
-
-
-def _stub_backend(url, **settings):
-    backend = llm_http.HTTPBackend(url, model="m", backoff=0.001, **settings)
-    backend.sleep = lambda seconds: None
-    return backend
-
-
-def test_http_retries_429_and_5xx_then_answers(stub, monkeypatch):
-    monkeypatch.setenv("MLDT_TEST_KEY", "sk-test")
-    _Stub.script = [(429, {"error": "slow down"}), (503, {"error": "busy"}), (200, OK)]
-    answer = _stub_backend(stub, api_key_env="MLDT_TEST_KEY").complete("p", 4, stop=["\n"])
-    assert (answer.text, answer.tokens_in, answer.tokens_out) == ("walk", 3, 1)
-    assert len(_Stub.seen) == 3 and _Stub.seen[0]["path"] == "/v1/completions"
-    assert _Stub.seen[0]["auth"] == "Bearer sk-test"
-    assert _Stub.seen[0]["body"] == {"model": "m", "prompt": "p", "max_tokens": 4, "stop": ["\n"],
-                                     "temperature": 0.0, "top_p": 1.0, "seed": 0}
-
-
-def test_http_chat_request_shape(stub):
-    _Stub.script = [(200, {"choices": [{"message": {"role": "assistant", "content": "walk"}, "finish_reason": "length"}],
-                           "usage": {"prompt_tokens": 9, "completion_tokens": 1}})]
-    answer = _stub_backend(stub, api="chat").complete("the prompt", 1)
-    assert (answer.text, answer.finish_reason, answer.tokens_in) == ("walk", "length", 9)
-    assert _Stub.seen[0]["path"] == "/v1/chat/completions"
-    assert _Stub.seen[0]["body"]["messages"] == [{"role": "user", "content": "the prompt"}]
-    assert "prompt" not in _Stub.seen[0]["body"] and _Stub.seen[0]["auth"] is None
-
-
-def test_http_gives_up_after_retries(stub):
-    _Stub.script = [(500, {"error": "down"})] * 3
-    with pytest.raises(llm.LLMError, match="kept failing \\(HTTP 500\\) after 3 tries"):
-        _stub_backend(stub, retries=2).complete("p", 4)
-
-
-@pytest.mark.parametrize("status, body, error, match", [
-    (401, {"error": "bad key"}, llm.LLMError, "authentication failed; the environment variable MLDT_NO_KEY is not set"),
-    (404, {"error": "no such model"}, llm.LLMError, "HTTP 404: check the server URL"),
-    (400, {"error": {"message": "This model's maximum context length is 4097 tokens"}}, llm.PromptTooLong, "does not fit"),
-    (400, {"error": "bad"}, llm.LLMError, "HTTP 400"),
-])
-def test_http_errors_are_clear_and_not_retried(stub, status, body, error, match):
-    _Stub.script = [(status, body)]
-    with pytest.raises(error, match=match):
-        _stub_backend(stub, api_key_env="MLDT_NO_KEY").complete("p", 4)
-    assert len(_Stub.seen) == 1
-
-
-def test_http_unreachable_server(stub):
-    url = f"http://127.0.0.1:{_free_port()}/v1"
-    with pytest.raises(llm.LLMError, match="could not reach .* after 2 tries"):
-        _stub_backend(url, retries=1, timeout=2).complete("p", 4)
 
 
 @needs_model

@@ -7,11 +7,8 @@ import html
 import io
 import json
 import re
-import shutil
-import struct
 import subprocess
 import xml.etree.ElementTree as ET
-import zlib
 
 import pytest
 
@@ -20,11 +17,16 @@ import metrics
 import mldt
 import report
 import sim
-from conftest import SETTINGS, reference_backend, tiny_task
+from conftest import SETTINGS, chromium, png_pixels, reference_backend, tiny_task
 
 FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
 SVG = "{http://www.w3.org/2000/svg}"
 TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "runs")
+
+
+def tiny_set(dataset):
+    """The tiny tasks these tests' runs are made of, as the report loads a run's set."""
+    return [tiny_task(i, dataset) for i in range(8)]
 
 
 @pytest.fixture(scope="module")
@@ -43,7 +45,7 @@ def built(tmp_path_factory):
         evaluate.run(ts, mldt.make_planner("embodied"), reference_backend(ts, broken={"t001", "t002"}),
                      dirs[-1], settings | {"demos": 3}, progress=False)
     out = root / "report"
-    path = report.build_report(dirs, out, tasks_by_dataset=tasks)
+    path = report.build_report(dirs, out, tasks_by_dataset=tasks, load=tiny_set)
     return out, path, dirs
 
 
@@ -120,7 +122,7 @@ def test_the_page_is_self_contained_and_labels_the_papers_numbers(built):
 
 def test_same_runs_give_the_same_tables(built, tmp_path):
     out, _, dirs = built
-    again = report.build_report(dirs, tmp_path, tasks_by_dataset={})
+    again = report.build_report(dirs, tmp_path, tasks_by_dataset={}, load=tiny_set)
     for name in ("table2", "table3", "per_dataset", "errors", "steps"):
         assert (tmp_path / f"{name}.csv").read_bytes() == (out / f"{name}.csv").read_bytes()
     assert (tmp_path / "fig6.svg").read_bytes() == (out / "fig6.svg").read_bytes()
@@ -156,7 +158,7 @@ def shipped_like(tmp_path_factory):
             evaluate.run(ts, mldt.make_planner(method), backend, dirs[-1],
                          SETTINGS | {"dataset": dataset, "method": method, "demos": demos}, progress=False)
     out = root / "report"
-    return out, report.build_report(dirs, out, tasks_by_dataset=tasks)
+    return out, report.build_report(dirs, out, tasks_by_dataset=tasks, load=tiny_set)
 
 
 def svg_of(out, name):
@@ -273,7 +275,7 @@ def test_two_models_stand_side_by_side_named_by_family_and_size(tmp_path):
         evaluate.run(tasks, mldt.make_planner(method), backend, dirs[-1],
                      SETTINGS | {"method": method, "demos": demos}, progress=False)
     out = tmp_path / "report"
-    report.build_report(dirs, out, tasks_by_dataset={"indistribution": tasks})
+    report.build_report(dirs, out, tasks_by_dataset={"indistribution": tasks}, load=tiny_set)
     for name in ("table2", "table3", "per_dataset", "errors", "costs", "steps"):
         rows = list(csv.DictReader(io.StringIO((out / f"{name}.csv").read_text())))
         assert [(r["method"], r["model"]) for r in rows if r["method"] != "oracle"] == [
@@ -293,47 +295,6 @@ def test_two_models_stand_side_by_side_named_by_family_and_size(tmp_path):
 
 
 # ----------------------------------------------------------------------------- headless browser
-
-def png_pixels(data: bytes) -> tuple[int, int, int, list[bytes]]:
-    """Decode an 8-bit RGB/RGBA PNG (what Chromium writes): width, height, channels, rows."""
-    assert data[:8] == b"\x89PNG\r\n\x1a\n"
-    pos, idat, header = 8, b"", None
-    while pos < len(data):
-        length, kind = struct.unpack(">I4s", data[pos:pos + 8])
-        chunk = data[pos + 8:pos + 8 + length]
-        if kind == b"IHDR":
-            header = struct.unpack(">IIBBBBB", chunk)
-        elif kind == b"IDAT":
-            idat += chunk
-        pos += 12 + length
-    width, height, depth, color = header[:4]
-    assert depth == 8 and color in (2, 6)
-    channels = 3 if color == 2 else 4
-    raw, stride, rows, previous = zlib.decompress(idat), width * channels, [], bytearray(width * channels)
-    for y in range(height):
-        kind, line = raw[y * (stride + 1)], bytearray(raw[y * (stride + 1) + 1:(y + 1) * (stride + 1)])
-        for i in range(stride):
-            a = line[i - channels] if i >= channels else 0
-            b, c = previous[i], previous[i - channels] if i >= channels else 0
-            if kind == 1:
-                line[i] = (line[i] + a) & 255
-            elif kind == 2:
-                line[i] = (line[i] + b) & 255
-            elif kind == 3:
-                line[i] = (line[i] + (a + b) // 2) & 255
-            elif kind == 4:
-                p = a + b - c
-                pa, pb, pc = abs(p - a), abs(p - b), abs(p - c)
-                line[i] = (line[i] + (a if pa <= pb and pa <= pc else b if pb <= pc else c)) & 255
-        rows.append(bytes(line))
-        previous = line
-    return width, height, channels, rows
-
-
-def chromium() -> str | None:
-    return next((shutil.which(n) for n in ("chromium", "chromium-browser", "google-chrome")
-                 if shutil.which(n)), None)
-
 
 @pytest.mark.skipif(chromium() is None, reason="no Chromium here (apt-get install chromium)")
 def test_report_renders_in_headless_chromium(built, tmp_path):
@@ -403,17 +364,48 @@ def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
         backend._identity = {"kind": "scripted", "adapter": "smollm2-135m-embodied.gguf", "adapter_sha256": sha}
         dirs.append(tmp_path / sha[0])
         evaluate.run(tasks, mldt.make_planner("embodied"), backend, dirs[-1], SETTINGS, progress=False)
-    cells = report.gather(dirs)
+    cells = report.gather(dirs, tiny_set)
     labels = sorted(label for _, label in cells)
     assert labels == ["scripted, +smollm2-135m-embodied, N=0, adapter aaaaaaaa",
                       "scripted, +smollm2-135m-embodied, N=0, adapter bbbbbbbb"]
     rows = [cells[("embodied", label)]["indistribution"]["records"] for label in labels]
     assert [len(r) for r in rows] == [3, 3]
     assert [metrics.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
-    alone = report.gather(dirs[:1])
+    alone = report.gather(dirs[:1], tiny_set)
     assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
     (dirs[1] / "manifest.json").write_text((dirs[1] / "manifest.json").read_text().replace("b" * 64, ""))
-    assert len(report.gather(dirs)) == 1        # a run without a checksum is not a second adapter
+    assert sorted(label for _, label in report.gather(dirs, tiny_set)) == [   # not a second adapter, but not the same row
+        "scripted, +smollm2-135m-embodied, N=0, adapter_sha256 aaaaaaaa",
+        "scripted, +smollm2-135m-embodied, N=0, adapter_sha256 none"]
+
+
+def _run_as(tmp_path, name, identity, tasks, broken=(), planner=None):
+    backend = reference_backend(tasks, broken=broken)
+    backend._identity = identity
+    evaluate.run(tasks, planner or mldt.make_planner("embodied"), backend, tmp_path / name, SETTINGS, progress=False)
+    return tmp_path / name
+
+
+def test_a_users_run_gets_its_own_labelled_row_beside_the_shipped_one(tmp_path):
+    """A run over HTTP, or with another setting, of a row's model is a row of its own, labelled by what
+    differs; a run that truly is the same row still merges with it (the one with more records kept)."""
+    tasks = [tiny_task(i, "indistribution") for i in range(3)]
+    local = {"kind": "llama.cpp", "model": "m.gguf", "model_sha256": "c" * 64, "repeat_penalty": 1.0,
+             "loop_stop": "loop-v1"}
+    served = {"kind": "openai-http", "api": "completions", "model": "m.gguf", "model_sha256": None,
+              "repeat_penalty": 1.0, "top_k": 40, "loop_stop": "loop-v1"}
+    dirs = [_run_as(tmp_path, "shipped", local, tasks), _run_as(tmp_path, "http", served, tasks, broken={"t001"}),
+            _run_as(tmp_path, "penalty", {**local, "repeat_penalty": 1.1}, tasks),
+            _run_as(tmp_path, "again", local, tasks[:2])]
+    cells = report.gather(dirs, tiny_set)
+    assert sorted(label for _, label in cells) == [
+        "m, N=0, kind llama.cpp, repeat_penalty 1.0", "m, N=0, kind llama.cpp, repeat_penalty 1.1",
+        "m, N=0, kind openai-http, repeat_penalty 1.0"]
+    rows = {label: cell["indistribution"] for (_, label), cell in cells.items()}
+    assert [len(c["records"]) for c in rows.values()] == [3, 3, 3]
+    assert rows["m, N=0, kind llama.cpp, repeat_penalty 1.0"]["dir"] == dirs[0]
+    assert metrics.metrics(rows["m, N=0, kind openai-http, repeat_penalty 1.0"]["records"])["success"] == 2
+    assert list(report.gather(dirs[:1], tiny_set)) == [("embodied", "m, N=0")]      # alone, a row keeps its plain label
 
 
 class _MismatchPlanner:

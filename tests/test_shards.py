@@ -68,3 +68,31 @@ def test_merge_refuses_what_is_not_the_n_parts_of_one_run(shipped, tmp_path, cap
 def test_a_malformed_shard_is_a_message(text, tmp_path, capsys):
     code = cli.main(["eval", "--dataset", DATASET, "--method", "oracle", "--shard", text, "--run", str(tmp_path / "r")])
     assert code == 2 and "write I/N" in capsys.readouterr().err
+
+
+def test_the_stores_of_two_shards_merge_into_one_that_replays_the_merged_run(tmp_path):
+    """Two machines each run a shard and record into their own store; `mldt merge` joins the run
+    directories and `mldt transcripts merge` the stores, and the merged store replays the merged run."""
+    import mldt
+    import transcripts
+    from conftest import SETTINGS, TASKS, reference_backend
+    planner = mldt.make_planner("embodied")
+    for part in (1, 2):
+        store = transcripts.TranscriptStore(tmp_path / f"machine{part}.jsonl.gz")
+        recorder = transcripts.RecordingBackend(reference_backend(TASKS, broken={"t003"}), store)
+        evaluate.run(evaluate.shard_tasks(TASKS, (part, 2)), planner, recorder, tmp_path / f"part{part}",
+                     {**SETTINGS, "shard": f"{part}/2"}, progress=False)
+    merged = shards.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
+    out = tmp_path / "all.jsonl.gz"
+    assert cli.main(["transcripts", "merge", str(out), str(tmp_path / "machine1.jsonl.gz"),
+                     str(tmp_path / "machine2.jsonl.gz")]) == 0
+    replay = transcripts.ReplayBackend(transcripts.TranscriptStore(out), identity={"kind": "scripted"})
+    again = evaluate.run(TASKS, planner, replay, tmp_path / "replayed", SETTINGS, progress=False)
+    assert [evaluate.comparable(r) for r in again] == [evaluate.comparable(r) for r in merged]
+    assert len(transcripts.TranscriptStore(out)) == len(TASKS)
+    # a key two machines answered differently is refused, and nothing is written
+    other = transcripts.TranscriptStore(tmp_path / "other.jsonl.gz")
+    planner.plan(TASKS[0], transcripts.RecordingBackend(reference_backend(TASKS, broken={"t000"}), other))
+    assert cli.main(["transcripts", "merge", str(tmp_path / "bad.jsonl.gz"), str(out), str(other.path)]) == 2
+    assert not (tmp_path / "bad.jsonl.gz").exists()
+    assert cli.main(["transcripts", "merge", str(out), str(other.path)]) == 2      # OUT exists: a new file only
