@@ -13,7 +13,7 @@ PYTEST_ARGS ?=
 # The model `make model` fetches (fetch.py MODELS): smollm2-135m, or gemma3-270m (Gemma Terms of Use).
 MODEL ?= smollm2-135m
 
-.PHONY: all venv install model default-model peers test test-train reproduce data bench finetune clean
+.PHONY: all venv install model default-model peers test test-fast test-train reproduce data bench finetune clean
 
 all: test
 
@@ -44,6 +44,10 @@ peers: | $(PY)
 
 test: install default-model peers
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+# The fast tier: every test that loads no model and runs no whole pipeline (no model, no network).
+test-fast: install
+	MLDT_TEST_FAST=1 $(PY) -m pytest -m "not model and not e2e" $(PYTEST_ARGS)
 
 reproduce: install default-model
 	$(PY) -m cli reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),) $(if $(SHARD),--shard $(SHARD),)

@@ -401,8 +401,10 @@ def run_fields(manifest: dict) -> dict:
 
 def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings: dict, *,
         order: Callable[[Any], Any] | None = None, progress: bool = True,
-        label: str | None = None, parallel: int = 1) -> list[dict]:
+        label: str | None = None, parallel: int = 1, known: Sequence | None = None) -> list[dict]:
     """Evaluate `tasks` into `run_dir`, resuming what is there; the records of `tasks`, in task order.
+    `known`: every task of the run's set; a resume then refuses a record of any other task and takes
+    the outcomes of the records there from executing their plans again (run_records).
 
     `settings` holds every setting that defines the run (dataset, method, demos, rules, ...; `limit`
     may change on resumption). `order` sorts the tasks still to do (e.g. by first prompt, so that
@@ -421,7 +423,7 @@ def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings:
     with exclusive(run_dir):         # first: a refused or concurrent run must not touch the manifest
         manifest = open_run_dir(run_dir, build_manifest(settings, planner, backend))
         return _run_locked(tasks, planner, backend, run_dir, settings, manifest, order, progress, label,
-                           parallel)
+                           parallel, known)
 
 
 class exclusive:
@@ -449,9 +451,10 @@ class exclusive:
 
 
 def _run_locked(tasks, planner, backend, run_dir: Path, settings: dict, manifest: dict, order, progress,
-                label, parallel: int = 1) -> list[dict]:
+                label, parallel: int = 1, known: Sequence | None = None) -> list[dict]:
     records_path = run_dir / RECORDS
-    done = {record["task_id"]: record for record in run_records(run_dir, manifest, repair=True)}
+    known_ids = None if known is None else {t.task_id: t for t in known}
+    done = {record["task_id"]: record for record in run_records(run_dir, manifest, repair=True, tasks=known_ids)}
     by_id = {t.task_id: t for t in tasks}
     for task_id, record in done.items():
         if task_id in by_id and record.get("task_sha256") != task_sha256(by_id[task_id]):
@@ -782,4 +785,4 @@ def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos
             else plugins.plugin_identity(planner)               # changed student code: resume refused
     key = prompt_order(tasks, planner, backend) if order and backend is not None else None
     return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
-               label=f"{dataset}/{method}", parallel=parallel)
+               label=f"{dataset}/{method}", parallel=parallel, known=all_tasks)

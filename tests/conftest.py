@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import random
 import shutil
 import struct
@@ -79,7 +80,41 @@ def reference_backend(tasks, method="embodied", broken=()):
 MODEL = fetch.MODELS[fetch.DEFAULT_MODEL]
 
 
-needs_model = pytest.mark.skipif(fetch.verify(MODEL) is not None, reason="default model missing: run `make model`")
+# A test that loads a real model is marked `model` (`@needs_model`, or pytestmark), one that runs the
+# whole pipeline `e2e`: `make test-fast` deselects both, and MLDT_TEST_FAST=1 (which it sets) makes any
+# unmarked test that loads a model fail, so the fast tier stays model-free. A `model` test skips where
+# the default model is not fetched.
+needs_model = pytest.mark.model
+_MODEL_MISSING = fetch.verify(MODEL) is not None
+
+
+# Fixtures that load a real model or start a model server: a test using one is a `model` test.
+MODEL_FIXTURES = {"server_url", "local", "pair", "base", "gemma"}
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if MODEL_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.model)
+        if _MODEL_MISSING and item.get_closest_marker("model"):
+            item.add_marker(pytest.mark.skip(reason="default model missing: run `make model`"))
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _fast_tier_loads_no_model():
+    if not os.environ.get("MLDT_TEST_FAST"):
+        yield
+        return
+    original = llm.LlamaBackend._load
+
+    def refuse(self, *args, **kwargs):
+        raise AssertionError("this test loads a real model: mark it `model` (tests/conftest.py, needs_model)")
+
+    llm.LlamaBackend._load = refuse
+    try:
+        yield
+    finally:
+        llm.LlamaBackend._load = original
 
 
 # --- the command line -----------------------------------------------------------------------------

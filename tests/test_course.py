@@ -21,7 +21,7 @@ import evaluate
 import grade
 import oracle
 import pages
-from conftest import chromium
+from conftest import chromium, png_pixels
 
 ROOT = Path(__file__).resolve().parent.parent
 AUTOGRADER = ROOT / "examples" / "gradescope" / "run_autograder"
@@ -188,6 +188,16 @@ def test_a_students_page_renders_in_headless_chromium(ten, tmp_path):
                           f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.resolve().as_uri()],
                          check=True, capture_output=True, text=True, timeout=120).stdout
     assert dom.count("<details") == 10 and "goal not reached" in dom and "<table class=\"steps\">" in dom
+    shot = tmp_path / "page.png"
+    subprocess.run([chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--no-first-run",
+                    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+                    f"--user-data-dir={tmp_path / 'profile2'}", "--window-size=1200,1200", f"--screenshot={shot}",
+                    page.resolve().as_uri()], check=True, capture_output=True, timeout=120)
+    width, height, channels, rows = png_pixels(shot.read_bytes())
+    dark = sum(r[x] + r[x + 1] + r[x + 2] < 200 for r in rows[::4] for x in range(0, width * channels, channels * 4))
+    amber = sum(r[x] > 120 and r[x + 2] < 60 and r[x] - r[x + 2] > 80       # the "goal not reached" status
+                for r in rows[::4] for x in range(0, width * channels, channels * 4))
+    assert (width, height) == (1200, 1200) and dark > 500 and amber > 20
 
 
 def test_markdown_for_a_terminal_shows_no_html_entities(ten, tmp_path):
@@ -336,3 +346,26 @@ def test_a_record_of_another_sets_task_is_refused_naming_its_line(rule_run, caps
         evaluate.load_run(rule_run, datagen.load_tasks)
     assert cli.main(["report", "--runs", str(rule_run), "--out", str(rule_run.parent / "report")]) == 2
     assert "line 5" in capsys.readouterr().err and not (rule_run.parent / "report").exists()
+
+
+def test_resuming_a_run_with_a_record_of_another_sets_task_is_refused(rule_run, capsys):
+    path = rule_run / evaluate.RECORDS
+    lines = path.read_text().splitlines()
+    path.write_text("\n".join(lines + [json.dumps(json.loads(lines[0]) | {"task_id": "longtasks-0001"})]) + "\n")
+    assert cli.main(["eval", "--dataset", "indistribution", "--planner",
+                     f"{ROOT / 'examples' / 'rule_planner.py'}:RulePlanner", "--limit", "6", "--run", str(rule_run)]) == 2
+    assert "line 5: task 'longtasks-0001' is not a task of the run's set" in capsys.readouterr().err
+
+
+def test_two_students_plugins_of_one_name_keep_two_rows_in_the_report(tmp_path):
+    import report
+    dirs = []
+    for student, limit in (("alice", 2), ("bob", 3)):
+        plugin = tmp_path / f"{student}.py"
+        plugin.write_text((ROOT / "examples" / "rule_planner.py").read_text().replace('name = "rules"', 'name = "my-planner"')
+                          + f"\n# {student}\n")
+        dirs.append(tmp_path / student)
+        assert cli.main(["eval", "--dataset", "indistribution", "--planner", f"{plugin}:RulePlanner",
+                         "--limit", str(limit), "--run", str(dirs[-1])]) == 0
+    cells = report.gather(dirs)
+    assert len(cells) == 2 and sorted(len(c["indistribution"]["records"]) for c in cells.values()) == [2, 3]

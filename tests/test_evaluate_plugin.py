@@ -13,6 +13,7 @@ from mldt import PlanResult
 
 class OraclePlugin:
     name = "{name}"
+    uses_model = False
 
     def plan(self, task, backend):
         return PlanResult(plan=oracle.oracle_plan(task.scene, task.goal))

@@ -166,6 +166,7 @@ needs_gemma = pytest.mark.skipif(fetch.verify(GEMMA) is not None,
                                  reason="Gemma 3 270M missing: run `make model MODEL=gemma3-270m`")
 
 
+@pytest.mark.model
 @needs_gemma
 def test_the_kit_opens_gemma_and_completes_a_raw_prompt():
     import backends

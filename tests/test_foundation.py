@@ -64,6 +64,7 @@ def test_corrupt_model_without_network_is_removed_and_explained(models_copy: Pat
     assert not list(models_copy.glob("*.partial"))
 
 
+@pytest.mark.model
 def test_greedy_generation_is_deterministic():
     from llama_cpp import Llama
 

@@ -419,6 +419,7 @@ def test_loading_without_repack_turns_it_off_for_that_load_only():
 GEMMA = fetch.MODELS["gemma3-270m"]
 
 
+@pytest.mark.model
 @pytest.mark.skipif(fetch.verify(GEMMA) is not None, reason="Gemma 3 270M absent: `make model MODEL=gemma3-270m`")
 def test_gemma_answers_do_not_depend_on_what_the_kv_cache_held_before():
     """With repacked Q4_K weights, llama.cpp's answer to a prompt depended on the prompt before it

@@ -102,6 +102,7 @@ GEMMA = fetch.MODELS["gemma3-270m"]
 SHIPPED = Path(__file__).resolve().parents[1] / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
 
 
+@pytest.mark.model
 @pytest.mark.skipif(fetch.verify(GEMMA) is not None, reason="Gemma 3 270M absent: `make model MODEL=gemma3-270m`")
 def test_a_sliding_window_model_restores_only_states_that_fit_its_window():
     """Gemma 3 attends within 512 tokens in most layers. A saved state of about 600 tokens, restored

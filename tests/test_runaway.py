@@ -15,11 +15,9 @@ import backends
 import llm
 import transcripts
 import runaway
-from conftest import transcript_store
+from conftest import needs_model, transcript_store
 from runaway import MIN_SPAN, loop_end
 
-needs_model = pytest.mark.skipif(fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None,
-                                 reason="default model missing: run `make model`")
 LINE = "grab plate(id:1) in cabinet(id:2)\n"          # 34 characters
 
 

@@ -19,6 +19,7 @@ import lora_gguf
 import tune
 
 GEMMA = fetch.MODELS["gemma3-270m"]
+pytestmark = pytest.mark.model
 needs_gemma = pytest.mark.skipif(not GEMMA.path.exists(),
                                  reason="Gemma 3 270M is not fetched (python fetch.py gemma3-270m)")
 
