@@ -50,13 +50,13 @@ test-fast: install
 	MLDT_TEST_FAST=1 $(PY) -m pytest -m "not model and not e2e" $(PYTEST_ARGS)
 
 reproduce: install default-model
-	$(PY) -m cli reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),) $(if $(SHARD),--shard $(SHARD),)
+	$(VENV)/bin/mldt reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),) $(if $(SHARD),--shard $(SHARD),)
 
 # Regenerate data/ (scenes, tasks, manifest) byte for byte from the generator's seeds, then the
 # demo pools that are rendered from the training split.
 data: install
-	$(PY) -m cli data
-	$(PY) -m cli demos
+	$(VENV)/bin/mldt data
+	$(VENV)/bin/mldt demos
 
 # Benchmarks write their figures to results/bench/*.json.
 bench: install model
@@ -80,8 +80,8 @@ test-train: install $(VENV)/.installed-train model
 # last checkpoint; a run whose corpus or settings changed is refused there. FRESH=1 discards the
 # checkpoints and trains every adapter from the first step.
 finetune: install $(VENV)/.installed-train model
-	$(PY) -m cli corpus --method all --teacher oracle
-	$(PY) -m cli tune --method all $(if $(filter 1,$(FRESH)),--fresh,)
+	$(VENV)/bin/mldt corpus --method all --teacher oracle
+	$(VENV)/bin/mldt tune --method all $(if $(filter 1,$(FRESH)),--fresh,)
 
 clean:
 	rm -rf $(VENV) models build *.egg-info .pytest_cache .hypothesis results/runs results/tmp results/cache results/tune \

@@ -11,6 +11,9 @@ import importlib
 import os
 import select
 import sys
+import warnings
+
+import kit
 
 COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "eval_cli", "shards", "reproduce", "corpus", "tune", "course", "tracing"]
 
@@ -30,7 +33,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """Python's warnings, as a command line shows them: `warning: ...` (kit.warn), not file:line."""
+    kit.warn(message)
+
+
 def main(argv: list[str] | None = None) -> int:
+    warnings.showwarning = _show_warning
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "run", None):

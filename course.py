@@ -26,7 +26,7 @@ import plugins
 import prompts
 import sim
 import tracing
-from kit import DATASETS, METHODS, sha256_text, write_atomic
+from kit import DATASETS, METHODS, sha256_text, warn, write_atomic
 from pages import html_text, visible
 from submission import SubmissionError
 
@@ -292,8 +292,8 @@ def read_roster(path: str | Path) -> dict[str, str]:
 
 def _warn_unparsed(report: dict) -> None:
     if any(p["code"] == "method" for p in report["problems"]):
-        print(f"warning: {report['submission']}: lines hold \"output\" but no --method was given; those tasks "
-              "count as invalid", file=sys.stderr)
+        warn(f"{report['submission']}: lines hold \"output\" but no --method was given; those tasks count as "
+             "invalid")
 
 
 def _gradescope(args, tasks, method, rules, label) -> int:

@@ -13,7 +13,7 @@ from datagen import DataError
 from evaluate import (DEFAULT_MODEL, RECORDS, RUNS_DIR, RunError, evaluate_dataset, open_model, parse_shard, run_name,
                       start_over)
 from grammar import GrammarError
-from kit import DATASETS, METHODS
+from kit import DATASETS, METHODS, warn
 from metrics import summary_line
 
 
@@ -114,8 +114,7 @@ def _evaluate(args, planner, options: list[str]) -> int:
     datasets = args.sets if args.assignment else DATASETS if args.dataset == "all" else (args.dataset,)
     uses_model = planner is None or planner.uses_model
     if not uses_model and (args.model or args.adapter or args.replay):
-        print(f"warning: {planner.name} sets uses_model = False: --model, --adapter and --replay are not used",
-              file=sys.stderr)
+        warn(f"{planner.name} sets uses_model = False: --model, --adapter and --replay are not used")
     model = args.model if uses_model else None
     defaults = sim.DEFAULT_OPTIONS[args.rules]
     suffix = "".join(f"-no-{o}" for o in sorted(defaults - set(options))) + \

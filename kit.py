@@ -10,6 +10,7 @@ import contextlib
 import hashlib
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
@@ -21,6 +22,12 @@ DATASET_NAMES = {"indistribution": "In-Distribution", "novelscenes": "NovelScene
                  "noveltasks": "NovelTasks", "longtasks": "LongTasks"}
 LLM_METHODS = ("embodied", "react", "mldt", "mldt-goal", "mldt-task")   # the paper's modes (mldt.py)
 METHODS = LLM_METHODS + ("oracle",)                                      # and the upper bound, no model
+
+
+def warn(message) -> None:
+    """The one way the kit warns a person: `warning: ...` on stderr, as errors print `error: ...`
+    (the command line routes Python's own warnings here too, cli.py)."""
+    print(f"warning: {message}", file=sys.stderr)
 
 
 def sha256_text(text: str) -> str:

@@ -42,7 +42,7 @@ import mldt
 import report
 from datagen import DataError
 from evaluate import DATASETS, RUNS_DIR, RunError
-from kit import LLM_METHODS, METHODS, ROOT
+from kit import LLM_METHODS, METHODS, ROOT, warn
 from transcripts import RecordingBackend, ReplayBackend, TranscriptStore
 
 TRANSCRIPTS_DIR = ROOT / "data" / "transcripts"
@@ -245,7 +245,15 @@ def spot_check(tasks_per_dataset: int = 1, model: str = evaluate.DEFAULT_MODEL, 
 # (an entry whose row does not ship is skipped).
 OTHER_SPOT_PLANS = {"gemma3-270m": (("mldt", 3, None, ("indistribution",), 1),
                                     ("mldt", 0, str(ADAPTERS_DIR / "gemma3-270m-mldt.gguf"), ("indistribution",),
-                                     SPOT_CALLS))}
+                                     SPOT_CALLS),
+                                    # its fine-tuned baselines and ablations (issue 49), one call each
+                                    ("embodied", 0, str(ADAPTERS_DIR / "gemma3-270m-embodied.gguf"),
+                                     ("novelscenes",), 1),
+                                    ("react", 0, str(ADAPTERS_DIR / "gemma3-270m-react.gguf"), ("noveltasks",), 1),
+                                    ("mldt-goal", 0, str(ADAPTERS_DIR / "gemma3-270m-mldt-goal.gguf"),
+                                     ("longtasks",), 1),
+                                    ("mldt-task", 0, str(ADAPTERS_DIR / "gemma3-270m-mldt-task.gguf"),
+                                     ("indistribution",), 1))}
 
 
 def spot_check_models(tasks_per_dataset: int = 1, calls_per_task: int | None = None,
@@ -356,7 +364,7 @@ def _backend_of(path: Path) -> dict | None:
     try:
         return json.loads(path.read_text(encoding="utf-8")).get("backend")
     except (OSError, ValueError, AttributeError) as err:
-        print(f"warning: {path} left alone: it cannot be read ({err})", file=sys.stderr)
+        warn(f"{path} left alone: it cannot be read ({err})")
         return None
 
 
@@ -386,7 +394,7 @@ def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, a
                     locks.enter_context(evaluate.exclusive(run_dir))
             except RunError as err:
                 busy.add(name)
-                print(f"warning: the runs of {name} left alone: {err}", file=sys.stderr)
+                warn(f"the runs of {name} left alone: {err}")
                 continue
             for run_dir in run_dirs:
                 shutil.rmtree(run_dir)
@@ -403,7 +411,7 @@ def retire_stale(live_root: Path = LIVE_DIR, out_root: Path = TRANSCRIPTS_DIR, a
         try:
             identities = list(TranscriptStore(store).identities().values())
         except (OSError, llm.TranscriptError) as err:
-            print(f"warning: {store} left alone: {err}", file=sys.stderr)
+            warn(f"{store} left alone: {err}")
             continue
         if identities and all(stale(identity) for identity in identities):
             store.unlink(missing_ok=True)

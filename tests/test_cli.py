@@ -3,6 +3,7 @@ quietly with SIGPIPE's exit status, while a broken pipe that is not stdout keeps
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import subprocess
 import sys
@@ -50,3 +51,28 @@ def test_broken_pipe_elsewhere_is_not_hidden(monkeypatch):
     monkeypatch.setattr(cli, "build_parser", parser_with_fake_command)
     with pytest.raises(BrokenPipeError, match="model server"):
         cli.main(["fake"])
+
+
+def test_a_warning_prints_as_warning_colon_not_pythons_file_and_line(tmp_path):
+    """A store with a cut-off last record warns; the command line shows it as `warning: ...`."""
+    from conftest import transcript_store
+    store = transcript_store(tmp_path, {"kind": "scripted"}, [("p", "an answer", "stop", None),
+                                                              ("q", "another", "stop", None)])
+    store.path.write_bytes(store.path.read_bytes()[:-10])          # the last record cut off
+    done = subprocess.run([sys.executable, "-m", "cli", "complete", "--backend", f"replay:{store.path}",
+                           "--max-tokens", "64", "p"],
+                          capture_output=True, text=True, timeout=120, cwd=Path(__file__).resolve().parent.parent)
+    lines = [line for line in done.stderr.splitlines() if "cut-off last record" in line]
+    assert len(lines) == 1 and lines[0].startswith("warning: ") and "UserWarning" not in done.stderr
+
+
+def test_the_mldt_command_works_from_a_folder_holding_folders_named_like_the_kits_modules(tmp_path):
+    """A course folder with `report/` and `transcripts/` in it: `python -m cli` there would import those
+    folders in place of the kit's modules; the installed `mldt` command does not look there."""
+    for name in ("report", "transcripts", "grade", "sim"):
+        (tmp_path / name).mkdir()
+    mldt = Path(sys.executable).parent / "mldt"
+    done = subprocess.run([str(mldt), "assignment", "--dataset", "indistribution", "--sample", "2", "--seed", "1",
+                           "--out", "a.json"], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert json.loads((tmp_path / "a.json").read_text())["kind"] == "mldt-assignment"
