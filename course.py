@@ -150,7 +150,7 @@ def settings_agree(assignment: Assignment, dataset: str | None, method: str | No
     clashes = []
     if dataset is not None and set(assignment.datasets) != (set(DATASETS) if dataset == "all" else {dataset}):
         clashes.append(f"--dataset {dataset} (the assignment's: {', '.join(assignment.datasets)})")
-    if method is not None and method != assignment.method:
+    if method is not None and assignment.method is not None and method != assignment.method:
         clashes.append(f"--method {method} (the assignment's: {assignment.method})")
     if rules is not None and rules != assignment.rules:
         clashes.append(f"--rules {rules} (the assignment's: {assignment.rules})")
@@ -268,7 +268,8 @@ def _scope(args) -> tuple[list, str | None, str, str]:
         clash = settings_agree(assignment, args.dataset, getattr(args, "method", None), getattr(args, "rules", None))
         if clash:
             raise CourseError(clash)
-        return list(assignment.tasks), assignment.method, assignment.rules, Path(args.assignment).stem
+        method = assignment.method or getattr(args, "method", None)    # plan lines: any format may be given
+        return list(assignment.tasks), method, assignment.rules, Path(args.assignment).stem
     if not args.dataset:
         raise CourseError("give --dataset D (or all), or --assignment A.json")
     return (grade.load_dataset(args.dataset, args.split), getattr(args, "method", None),
