@@ -81,9 +81,17 @@ def test_a_ten_task_assignment_grades_a_half_complete_submission_at_fifty_percen
 def test_the_assignment_stands_in_for_dataset_method_and_rules(ten, tmp_path, capsys):
     path, assignment, plans = ten
     sub = submission(tmp_path / "s.jsonl", plans, list(plans))
-    assert cli.main(["grade", str(sub), "--assignment", str(path), "--method", "react"]) == 2
-    assert "--assignment disagrees with --method react" in capsys.readouterr().err
+    embodied = tmp_path / "embodied.json"
+    assert cli.main(["assignment", "--dataset", "indistribution", "--tasks", ",".join(plans), "--method", "embodied",
+                     "--out", str(embodied)]) == 0
+    capsys.readouterr()
+    assert cli.main(["grade", str(sub), "--assignment", str(embodied), "--method", "react"]) == 2
+    assert "--assignment disagrees with --method react (the assignment's: embodied)" in capsys.readouterr().err
     assert cli.main(["grade", str(sub), "--assignment", str(path), "--dataset", "indistribution", "--rules", "mldt"]) == 0
+    assert cli.main(["grade", str(sub), "--assignment", str(path), "--dataset", "longtasks"]) == 2
+    assert "--assignment disagrees with --dataset longtasks" in capsys.readouterr().err
+    # a plan-lines assignment takes the format of `output` lines from --method
+    assert cli.main(["grade", str(sub), "--assignment", str(path), "--method", "react"]) == 0
 
 
 def test_export_and_eval_take_exactly_the_assignments_tasks(ten, tmp_path, capsys):
