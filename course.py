@@ -237,7 +237,7 @@ def student_page(report: dict, tasks: Sequence) -> str:
              for r in report["tasks"] if r["task_id"] in by_id]
     s = report["summary"]
     rows = "".join(f"<tr><td>{html_text(name)}</td><td class=\"n\">{row['n']}</td>"
-                   + "".join(f"<td class=\"n\">{grade._pct(row[k])}</td>" for k in ("sr", "exe", "gcr"))
+                   + "".join(f"<td class=\"n\">{grade.percent_text(row[k])}</td>" for k in ("sr", "exe", "gcr"))
                    + f"<td class=\"n\">{row['graded']}</td><td class=\"n\">{row['missing']}</td>"
                    f"<td class=\"n\">{row['invalid']}</td></tr>\n"
                    for name, row in [("all", s["overall"]), *s["by_dataset"].items()])
@@ -351,7 +351,7 @@ def _cmd_grade(args) -> int:
         report = grade.grade_file(target, tasks, method, rules, label)
         _warn_unparsed(report)
         if args.out:
-            grade.write_reports(grade._output_folder(args.out), report, lambda r: student_page(r, tasks))
+            grade.write_reports(grade.output_folder(args.out), report, lambda r: student_page(r, tasks))
     except (CourseError, AssignmentError, grade.GradeError, SubmissionError, datagen.DataError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
@@ -412,7 +412,7 @@ def _grade_planners(args, tasks, rules, label) -> int:
     files = sorted(p for p in folder.iterdir() if p.suffix == ".py" and p.is_file() and not p.is_symlink())
     if not files:
         raise CourseError(f"no plugin files (*.py) in {folder.name!r}")
-    out = grade._output_folder(args.out or folder / "grades")
+    out = grade.output_folder(args.out or folder / "grades")
     timeout = plugins.DEFAULT_TIMEOUT if args.task_timeout is None else args.task_timeout
     limits = plugins.Limits(cpu_seconds=int((timeout or plugins.DEFAULT_TIMEOUT) * len(tasks)) + 60,
                             memory_bytes=WORKER_MEMORY)
@@ -422,7 +422,7 @@ def _grade_planners(args, tasks, rules, label) -> int:
         grade.write_reports(out, report, lambda r: student_page(r, tasks))
         reports.append(report)
         o = report["summary"]["overall"]
-        print(f"{path.name}: SR {grade._pct(o['sr'])} %, Exe {grade._pct(o['exe'])} %", file=sys.stderr)
+        print(f"{path.name}: SR {grade.percent_text(o['sr'])} %, Exe {grade.percent_text(o['exe'])} %", file=sys.stderr)
     rows = grade.leaderboard(reports, read_roster(args.roster) if args.roster else None)
     grade.write_leaderboard(out, rows, f"Leaderboard: {label} (planners)")
     sys.stdout.write(json.dumps(rows, indent=2, sort_keys=True) + "\n" if args.json
@@ -438,7 +438,7 @@ def _plugin_report(path: Path, tasks, rules, label, out: Path, timeout, limits, 
     try:
         planner = plugins.PluginPlanner(str(path), timeout=timeout, limits=limits)
     except plugins.PlannerLoadError as err:
-        records = [grade._unrun(t, rules, "invalid", f"the plugin did not load: {err}") for t in tasks]
+        records = [grade.unrun(t, rules, "invalid", f"the plugin did not load: {err}") for t in tasks]
         return {**grade.report_from_run(path.name, sha, len(source), [], tasks, rules, label),
                 "summary": grade.summarize(records), "tasks": records,
                 "problems": [{"line": None, "code": "load", "message": str(err), "task_id": None}]}

@@ -130,7 +130,7 @@ def goal_labels(task) -> dict[str, str]:
     return {key: prompts.goal_label(task.scene, key) for key in sorted(task.goal)}
 
 
-def _unrun(task, rules: str, status: str, message: str, line: int | None = None,
+def unrun(task, rules: str, status: str, message: str, line: int | None = None,
            kind: str | None = None) -> dict:
     """The record of a task that was not executed, missing or invalid: no plan, not executable,
     every goal condition unmet, in goal order as sim.execute lists them (as PROMPT_TOO_LONG in
@@ -151,16 +151,16 @@ def grade_entry(task, entry: Entry, method: str | None, rules: str = "mldt",
     if entry.plan is not None:
         plan, dropped = list(entry.plan), []
     elif method is None:
-        return _unrun(task, rules, "invalid", 'the line holds "output": grade with --method FORMAT '
+        return unrun(task, rules, "invalid", 'the line holds "output": grade with --method FORMAT '
                       f'({", ".join(OUTPUT_FORMATS)}) to say how to parse it', entry.line, kind)
     else:
         plan, dropped, cut = plan_from_output(entry.output, method, entry.output_is_list)
         if len(plan) > limits.plan_steps:
-            return _unrun(task, rules, "invalid", f"the output parses to {len(plan)} steps (the limit is "
+            return unrun(task, rules, "invalid", f"the output parses to {len(plan)} steps (the limit is "
                           f"{limits.plan_steps})", entry.line, kind)
         longest = max(plan, key=len, default="")
         if len(longest) > limits.step_chars:
-            return _unrun(task, rules, "invalid", f"the output parses to a step of {len(longest)} "
+            return unrun(task, rules, "invalid", f"the output parses to a step of {len(longest)} "
                           f"characters (the limit is {limits.step_chars})", entry.line, kind)
     return _record(task, rules, "graded", entry.line, kind, plan, dropped, cut)
 
@@ -246,9 +246,9 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
             records.append(grade_entry(task, entry, method, rules, limits))
         elif task.task_id in rejected:
             bad = rejected[task.task_id]
-            records.append(_unrun(task, rules, "invalid", f"line {bad.line}: {bad.message}", bad.line))
+            records.append(unrun(task, rules, "invalid", f"line {bad.line}: {bad.message}", bad.line))
         else:
-            records.append(_unrun(task, rules, "missing", "no line for this task in the submission"))
+            records.append(unrun(task, rules, "missing", "no line for this task in the submission"))
     if submission.bytes_read == 0:
         problems.append(Problem(None, "empty", "the file is empty: no line to grade, so every task counts as "
                                 "missing"))
@@ -263,7 +263,7 @@ def grade(submission: Submission, tasks: Sequence, method: str | None = None, ru
 
 # ----------------------------------------------------------------------------- rendering
 
-def _pct(value: float | None) -> str:
+def percent_text(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
@@ -309,11 +309,11 @@ def render_markdown(report: dict, cell=md) -> str:
            "| set | tasks | SR % | Exe % | GCR % | graded | missing | invalid |",
            "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for name, row in [("all", s["overall"]), *s["by_dataset"].items()]:
-        out.append(f"| {cell(name)} | {row['n']} | {_pct(row['sr'])} | {_pct(row['exe'])} | {_pct(row['gcr'])} "
+        out.append(f"| {cell(name)} | {row['n']} | {percent_text(row['sr'])} | {percent_text(row['exe'])} | {percent_text(row['gcr'])} "
                    f"| {row['graded']} | {row['missing']} | {row['invalid']} |")
     out += ["", "By min-steps (the shortest plan's length):", "",
             "| min steps | tasks | SR % | Exe % | GCR % |", "| --- | ---: | ---: | ---: | ---: |"]
-    out += [f"| {b['bin']} | {b['n']} | {_pct(b['sr'])} | {_pct(b['exe'])} | {_pct(b['gcr'])} |"
+    out += [f"| {b['bin']} | {b['n']} | {percent_text(b['sr'])} | {percent_text(b['exe'])} | {percent_text(b['gcr'])} |"
             for b in s["by_min_steps"]]
     errors = s["overall"]["errors"]
     if errors:
@@ -386,7 +386,7 @@ _TEXT_COLUMNS = ("submission", "student_id", "sha256")
 
 
 def _cell(row: dict, key: str) -> str:
-    return _pct(row[key]) if key in _HEADINGS else str(row[key])
+    return percent_text(row[key]) if key in _HEADINGS else str(row[key])
 
 
 def _columns(rows: Sequence[dict]) -> tuple[str, ...]:
@@ -415,7 +415,7 @@ def leaderboard_csv(rows: Sequence[dict]) -> str:
     writer.writerow(_columns(rows) + tuple(f"{d}_{k}" for d, k in per_set))
     for row in rows:
         writer.writerow([safe(row[c]) if c in ("submission", "student_id") else _cell(row, c) for c in _columns(rows)]
-                        + [_pct(row["by_set"].get(d, {}).get(k)) for d, k in per_set])
+                        + [percent_text(row["by_set"].get(d, {}).get(k)) for d, k in per_set])
     return buffer.getvalue()
 
 
@@ -464,7 +464,7 @@ def load_dataset(spec: str, split: str = "test") -> list:
     return tasks
 
 
-def _output_folder(out: str | os.PathLike) -> Path:
+def output_folder(out: str | os.PathLike) -> Path:
     """`out`, refused when it is a symbolic link: a link inside a student's folder must not take the
     reports (and a leaderboard) anywhere else."""
     out = Path(out)
@@ -484,9 +484,9 @@ def report_from_run(name: str, sha256: str, size: int, records: Sequence[dict], 
     for task in tasks:
         run = by_id.get(task.task_id)
         if run is None:
-            graded.append(_unrun(task, rules, "missing", "the planner did not plan this task"))
+            graded.append(unrun(task, rules, "missing", "the planner did not plan this task"))
         elif run["error_type"] in evaluate.PLANNER_FAULTS:
-            rec = _unrun(task, rules, "graded", run["message"] or run["error_type"])
+            rec = unrun(task, rules, "graded", run["message"] or run["error_type"])
             graded.append({**rec, "error_type": run["error_type"]})
         else:
             graded.append(_record(task, rules, "graded", None, "plan", list(run["plan"]), list(run["dropped"])))
@@ -527,7 +527,7 @@ def grade_folder(folder: str | os.PathLike, tasks: Sequence, out: str | os.PathL
     and `page(report)` as NAME.grade.html where given) and the leaderboard into `out`; the leaderboard
     rows, and why each file that could not be read (and is not on the leaderboard) was left out.
     `out` must not be a symbolic link."""
-    folder, out = Path(folder), _output_folder(out)
+    folder, out = Path(folder), output_folder(out)
     files = submission_files(folder)
     if not files:
         raise GradeError(f"no *.jsonl submissions in folder {folder.name!r}")
