@@ -40,7 +40,7 @@ def test_every_shipped_run_replays_from_its_transcript(replayed):
         assert name.split("-" + settings["model"])[0] == settings["method"], name
 
 
-AWAITING_ROWS = {"gemma3-270m-embodied.gguf"}
+AWAITING_ROWS: set[str] = set()
 
 
 def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
