@@ -151,6 +151,17 @@ def shipped_runs(root: Path = TRANSCRIPTS_DIR) -> list[tuple[str, str, dict, Pat
     return found
 
 
+def shipped_plans(run: str, transcripts: Path = TRANSCRIPTS_DIR) -> list[tuple]:
+    """(task, plan) for every task of the shipped run `run` (a row's name, e.g.
+    mldt-smollm2-135m-smollm2-135m-mldt-n0) on every set it ships, replayed with no model."""
+    plans = []
+    for name, dataset, manifest, transcript in shipped_runs(transcripts):
+        if name == run:
+            planner, backend = manifest_planner(manifest), replay_backend(transcript, manifest["backend"])
+            plans += [(task, planner.plan(task, backend).plan) for task in datagen.load_tasks(dataset)]
+    return plans
+
+
 def replay_shipped(out_root: Path = REPRODUCE_DIR, transcripts: Path = TRANSCRIPTS_DIR,
                    progress: bool = True, load=None) -> list[Path]:
     """Replay every shipped run into a run directory under `out_root`; the run directories."""

@@ -93,12 +93,7 @@ def bench_trace() -> dict:
 
 def workloads() -> dict[str, list[tuple]]:
     tasks = [t for d in datagen.DATASETS for t in datagen.load_tasks(d)]
-    tuned = []
-    for name, dataset, manifest, transcript in reproduce.shipped_runs():
-        if name == TUNED_MLDT:
-            planner = reproduce.manifest_planner(manifest)
-            backend = reproduce.replay_backend(transcript, manifest["backend"])
-            tuned += [(t, planner.plan(t, backend).plan) for t in datagen.load_tasks(dataset)]
+    tuned = reproduce.shipped_plans(TUNED_MLDT)
     full = [(t, oracle.oracle_plan(t.scene, t.goal)) for t in tasks] + tuned
     prefixes = [(t, plan[:n]) for t, plan in tuned for n in range(1, len(plan) + 1)]
     return {"full_plans": full, "prefixes": prefixes}

@@ -39,13 +39,7 @@ def world_task(goal=None) -> sim.Task:
 def tuned_plans() -> list[tuple[sim.Task, list[str]]]:
     """The 400 plans of SmolLM2's fine-tuned MLDT row: its shipped transcripts replayed through the
     planner, as `make reproduce` does (no model)."""
-    plans = []
-    for name, dataset, manifest, transcript in reproduce.shipped_runs():
-        if name == TUNED_MLDT:
-            planner = reproduce.manifest_planner(manifest)
-            backend = reproduce.replay_backend(transcript, manifest["backend"])
-            plans += [(task, planner.plan(task, backend).plan) for task in datagen.load_tasks(dataset)]
-    return plans
+    return reproduce.shipped_plans(TUNED_MLDT)
 
 
 def outcome(execution: sim.Execution) -> tuple:
