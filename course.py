@@ -21,6 +21,7 @@ from typing import Sequence
 import datagen
 import evaluate
 import grade
+import llm
 import pages
 import plugins
 import prompts
@@ -352,7 +353,8 @@ def _cmd_grade(args) -> int:
         _warn_unparsed(report)
         if args.out:
             grade.write_reports(grade.output_folder(args.out), report, lambda r: student_page(r, tasks))
-    except (CourseError, AssignmentError, grade.GradeError, SubmissionError, datagen.DataError) as err:
+    except (CourseError, AssignmentError, grade.GradeError, SubmissionError, datagen.DataError,
+            evaluate.RunError, llm.LLMError) as err:        # llm: a model for --planners that does not open
         print(f"error: {err}", file=sys.stderr)
         return 2
     except OSError as err:
@@ -387,6 +389,8 @@ def _cmd_export(args) -> int:
 def _cmd_assignment(args) -> int:
     try:
         ids = [i.strip() for i in args.tasks.split(",") if i.strip()] if args.tasks is not None else None
+        if ids == []:
+            raise AssignmentError("--tasks names no task id (give ID,ID,...)")
         tasks = choose_tasks(args.dataset, ids, args.sample, args.seed)
         write_assignment(args.out, make_assignment(tasks, args.method, args.rules))
     except (AssignmentError, datagen.DataError, OSError) as err:
@@ -407,6 +411,11 @@ def _grade_planners(args, tasks, rules, label) -> int:
     """--planners DIR: each student's plugin file in workers of its own (the per-task timeout, a CPU
     budget and a memory limit), its plans executed here on the tasks as loaded; one row each."""
     folder = Path(args.planners)
+    if args.submission or args.gradescope:
+        raise CourseError("--planners grades a folder of plugins: give no submission and no --gradescope with it")
+    if args.task_timeout is not None and not 0 <= args.task_timeout < 1e9:
+        raise CourseError("--task-timeout takes seconds >= 0 (0: none)")
+    roster = read_roster(args.roster) if args.roster else None
     if not folder.is_dir():
         raise CourseError(f"--planners {folder.name!r} is not a folder of plugin files (*.py)")
     files = sorted(p for p in folder.iterdir() if p.suffix == ".py" and p.is_file() and not p.is_symlink())
@@ -423,7 +432,7 @@ def _grade_planners(args, tasks, rules, label) -> int:
         reports.append(report)
         o = report["summary"]["overall"]
         print(f"{path.name}: SR {grade.percent_text(o['sr'])} %, Exe {grade.percent_text(o['exe'])} %", file=sys.stderr)
-    rows = grade.leaderboard(reports, read_roster(args.roster) if args.roster else None)
+    rows = grade.leaderboard(reports, roster)
     grade.write_leaderboard(out, rows, f"Leaderboard: {label} (planners)")
     sys.stdout.write(json.dumps(rows, indent=2, sort_keys=True) + "\n" if args.json
                      else grade.leaderboard_markdown(rows, f"Leaderboard: {label} (planners)", _cell_for_stdout()))

@@ -68,7 +68,7 @@ def cmd_eval(args) -> int:
     if args.demos < 0 or (args.limit is not None and args.limit < 1) or args.parallel < 1:
         print("error: --demos must be >= 0, --limit >= 1 and --parallel >= 1", file=sys.stderr)
         return 2
-    if args.task_timeout is not None and (args.task_timeout < 0 or not args.planner):
+    if args.task_timeout is not None and (not 0 <= args.task_timeout < 1e9 or not args.planner):
         print("error: --task-timeout takes seconds >= 0 and applies to --planner plugins only", file=sys.stderr)
         return 2
     try:

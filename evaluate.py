@@ -555,9 +555,7 @@ def run_records(run_dir: Path, manifest: dict, repair: bool = False, tasks: Mapp
                                f"run's set {manifest['settings'].get('dataset')!r}: the file was edited or mixes "
                                f"runs; remove that line, then resume")
             try:
-                own = record.get("rule_options")
-                records[number - 1] = rescored(record, task, record.get("rules") or rules,
-                                               options if own is None else own)
+                records[number - 1] = rescored(record, task, rules, options)   # the run's rules, not the line's
             except RunError as err:
                 raise RunError(f"{path} line {number}: {err}") from None
     expected = {"dataset": manifest["settings"].get("dataset"), "method": manifest["planner"]["name"]}

@@ -18,6 +18,7 @@ import hashlib
 import importlib
 import importlib.util
 import json
+import math
 import os
 import re
 import select
@@ -162,15 +163,24 @@ class _Channel:
     def __init__(self, read_fd: int, write_fd: int):
         self.read_fd, self.write_fd, self._buffer = read_fd, write_fd, b""
 
-    def send(self, message: dict) -> None:
+    def send(self, message: dict, deadline: float | None = None) -> bool:
+        """Write one message; False once `deadline` has passed with the pipe still full (a worker that
+        does not read), so that the parent never blocks on a write."""
         data = (json.dumps(message, ensure_ascii=False, separators=(",", ":")) + "\n").encode("utf-8")
         view = memoryview(data)
         while view:
-            view = view[os.write(self.write_fd, view):]
+            if deadline is not None:
+                left = deadline - time.monotonic()
+                if left <= 0 or not select.select([], [self.write_fd], [], left)[1]:
+                    return False
+            view = view[os.write(self.write_fd, view[:select.PIPE_BUF] if deadline is not None else view):]
+        return True
 
     def receive(self, deadline: float | None = None) -> dict | None:
         """The next message; None once `deadline` (time.monotonic) has passed; EOFError when the
         other side closed its end; ValueError for a message that is not a JSON object."""
+        if deadline is not None and deadline <= time.monotonic():
+            return None
         while b"\n" not in self._buffer:
             if len(self._buffer) > MAX_MESSAGE:
                 raise ValueError(f"a message longer than {MAX_MESSAGE} bytes")
@@ -367,7 +377,7 @@ class _Worker:
         to_parent, from_worker = os.pipe()
         self.process = subprocess.Popen([sys.executable, "-c", WORKER_BOOT, kit_dir, str(to_worker), str(from_worker)],
                                         pass_fds=(to_worker, from_worker), stdin=subprocess.DEVNULL, stdout=2,
-                                        preexec_fn=limits.apply if limits else None)
+                                        preexec_fn=limits.apply if limits else None, start_new_session=True)
         os.close(to_worker)
         os.close(from_worker)
         self.channel = _Channel(to_parent, from_parent)
@@ -381,13 +391,24 @@ class _Worker:
             raise PlannerLoadError(f"{spec}: the plugin's process answered nonsense while loading")
         self.loaded = reply["loaded"]
 
+    def send(self, message: dict, deadline: float | None, doing: str) -> None:
+        if not self.channel.send(message, deadline):
+            self.kill()
+            raise PlannerFault(TIMEOUT, f"the planner ran past its time limit while {doing} (it stopped reading)")
+
     def reply(self, deadline: float | None, doing: str) -> dict:
         try:
             reply = self.channel.receive(deadline)
         except EOFError:
-            code = self.process.wait()
-            raise PlannerFault(PLANNER_ERROR, f"the planner's process ended ({_ended(code)}) while {doing}") from None
-        except (ValueError, UnicodeDecodeError):
+            try:
+                self.process.wait(timeout=2)          # a process that exits closes its pipe a moment before
+            except subprocess.TimeoutExpired:
+                pass
+            alive = self.process.poll() is None
+            code = self.kill()
+            how = "closed its pipe" if alive else f"ended ({_ended(code)})"
+            raise PlannerFault(PLANNER_ERROR, f"the planner's process {how} while {doing}") from None
+        except (ValueError, UnicodeDecodeError, RecursionError):
             self.kill()
             raise PlannerFault(PLANNER_ERROR, f"the planner's process sent unreadable data while {doing}") from None
         if reply is None:
@@ -396,11 +417,16 @@ class _Worker:
                                         "(--task-timeout S sets it; 0: none)")
         return reply
 
-    def kill(self) -> None:
+    def kill(self) -> int:
+        """End the worker and whatever it started in its session; its exit code."""
         if self.process.poll() is None:
-            self.process.kill()
-        self.process.wait()
+            try:
+                os.killpg(self.process.pid, 9)
+            except OSError:
+                self.process.kill()
+        code = self.process.wait()
         self.channel.close()
+        return code
 
 
 class PluginPlanner:
@@ -431,12 +457,13 @@ class PluginPlanner:
         worker = self._take()
         deadline = time.monotonic() + self.timeout if self.timeout else None
         try:
-            worker.channel.send({"task": task_payload(task),
-                                 "backend": None if backend is None else backend.identity()})
-            reply = worker.reply(deadline, f"planning {task.task_id}")
+            doing = f"planning {task.task_id}"
+            worker.send({"task": task_payload(task), "backend": None if backend is None else backend.identity()},
+                        deadline, doing)
+            reply = worker.reply(deadline, doing)
             while reply.get("op") == "complete":
-                worker.channel.send(self._answer(reply, backend))
-                reply = worker.reply(deadline, f"planning {task.task_id}")
+                worker.send(self._answer(reply, backend), deadline, doing)
+                reply = worker.reply(deadline, doing)
         except BaseException:            # a timeout, a dead worker, Ctrl-C, a failed model call
             self._drop(worker)
             raise
@@ -447,6 +474,7 @@ class PluginPlanner:
         """The parent's answer to a worker's model call (a fault for a malformed one)."""
         args = {k: request.get(k) for k in ("prompt", "max_tokens", "stop", "grammar")}
         if backend is None or not isinstance(args["prompt"], str) or not isinstance(args["max_tokens"], int) \
+                or isinstance(args["max_tokens"], bool) or args["max_tokens"] < 1 \
                 or not isinstance(args["stop"], list) or not all(isinstance(s, str) for s in args["stop"]) \
                 or not (args["grammar"] is None or isinstance(args["grammar"], str)):
             raise PlannerFault(PLANNER_ERROR, "the planner's process made a malformed model call")
@@ -454,6 +482,8 @@ class PluginPlanner:
             done = backend.complete(args["prompt"], args["max_tokens"], args["stop"], args["grammar"])
         except llm.PromptTooLong as err:
             return {"error": "prompt_too_long", "tokens": err.tokens, "n_ctx": err.n_ctx, "message": str(err)}
+        except ValueError as err:        # a grammar llama.cpp refuses (GrammarError): the plugin's request
+            return {"error": "bad_request", "message": one_line(err, 400)}
         return {"completion": {"text": done.text, "tokens_in": done.tokens_in, "tokens_out": done.tokens_out,
                                "seconds": done.seconds, "finish_reason": done.finish_reason, "key": done.key}}
 
@@ -479,10 +509,14 @@ class PluginPlanner:
                 raise PlannerFault(PLANNER_ERROR, "the run is stopping")
             worker = self._idle.pop() if self._idle else None
         if worker is None:
-            worker = _Worker(self.spec, self.timeout or DEFAULT_TIMEOUT, self.limits)
+            try:
+                worker = _Worker(self.spec, self.timeout or DEFAULT_TIMEOUT, self.limits)
+            except PlannerLoadError as err:
+                raise PlannerFault(PLANNER_ERROR, f"the planner did not load again: {one_line(err)}") from None
             if worker.loaded.get("source_sha256") != self.loaded.get("source_sha256"):
                 worker.kill()
-                raise PlannerLoadError(f"{self.spec} changed while the run was going on; run it again with --fresh")
+                raise PlannerFault(PLANNER_ERROR, f"{self.spec} changed while the run was going on (run it "
+                                                  f"again with --fresh)")
         with self._lock:
             self._busy.add(worker)
         return worker
@@ -524,4 +558,6 @@ class PluginPlanner:
 
 def _plain(value):
     """A value a worker sent, kept only if it is plain JSON text or a number."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
     return value if value is None or isinstance(value, (str, int, float)) and not isinstance(value, bool) else None

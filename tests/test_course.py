@@ -377,3 +377,21 @@ def test_two_students_plugins_of_one_name_keep_two_rows_in_the_report(tmp_path):
                          "--limit", str(limit), "--run", str(dirs[-1])]) == 0
     cells = report.gather(dirs)
     assert len(cells) == 2 and sorted(len(c["indistribution"]["records"]) for c in cells.values()) == [2, 3]
+
+
+def test_a_records_own_rules_are_not_the_ones_it_is_scored_under(rule_run):
+    path = rule_run / evaluate.RECORDS
+    lines = [json.loads(line) for line in path.read_text().splitlines()]
+    path.write_text("".join(json.dumps(r | {"rules": "vh", "rule_options": ["bogus"]}) + "\n" for r in lines))
+    _, loaded = evaluate.load_run(rule_run, datagen.load_tasks)
+    assert [r["success"] for r in loaded] == [r["success"] for r in lines]
+
+
+@pytest.mark.parametrize("argv", [["assignment", "--dataset", "indistribution", "--tasks", ",", "--out", "x.json"],
+                                  ["grade", "--planners", ".", "--dataset", "indistribution", "--task-timeout", "inf"],
+                                  ["eval", "--dataset", "indistribution", "--planner", "x.py:P", "--task-timeout", "nan"]])
+def test_mistaken_course_command_lines_are_one_line_errors(argv, tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and "Traceback" not in err and not (tmp_path / "x.json").exists()

@@ -308,3 +308,29 @@ def test_the_documented_example_plugin_answers_through_the_real_model_as_in_proc
     local = run(plugins.load_planner(spec), "local")
     assert [evaluate.comparable(r) for r in worker] == [evaluate.comparable(r) for r in local]
     assert all(r["calls"] == 1 and r["outputs"][0]["text"] for r in worker)
+
+
+@pytest.mark.parametrize("body, fault", [
+    ("os.close(int(sys.argv[3])); time.sleep(100)", "planner_error"),          # closes its pipe, lives on
+    ("os.write(int(sys.argv[3]), b'[' * 200000 + b'\\n'); time.sleep(100)", "planner_error"),   # too deep
+    ("[backend._channel.send({'op': 'complete', 'prompt': 'p' * 5000, 'max_tokens': 8, 'stop': [],"
+     " 'grammar': None}) for _ in range(3000)]", "timeout"),                  # floods, never reads
+])
+def test_a_worker_that_misbehaves_on_its_pipe_is_bounded_by_the_time_limit(tmp_path, body, fault):
+    plugin = write(tmp_path, f'''
+        import os, sys, time
+        from mldt import PlanResult
+        class Bad:
+            name = "bad"
+            def plan(self, task, backend):
+                {body}
+                return PlanResult(plan=[])
+        ''')
+    planner = plugins.PluginPlanner(f"{plugin}:Bad", timeout=3)
+    started = time.monotonic()
+    try:
+        out = evaluate.run(TASKS[:1], planner, llm.ScriptedBackend({}, default=""), tmp_path / "run", SETTINGS,
+                           progress=False)
+    finally:
+        planner.close()
+    assert out[0]["error_type"] == fault and time.monotonic() - started < 20
