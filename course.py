@@ -24,7 +24,6 @@ import grade
 import llm
 import pages
 import plugins
-import prompts
 import sim
 import tracing
 from kit import DATASETS, METHODS, sha256_text, warn, write_atomic
@@ -174,24 +173,17 @@ def goal_in_short(task) -> str:
     return "; ".join(part for part in (", ".join(moves), ", ".join(states)) if part)
 
 
-def _task_output(rec: dict, labels: dict[str, str]) -> str:
-    """What a student reads under one task on Gradescope."""
+def _task_output(rec: dict) -> str:
+    """What a student reads under one task on Gradescope: grade.py's words for the outcome."""
     if rec["success"]:
         return "success: the goal was reached."
-    lines = []
-    if rec.get("status") in ("missing", "invalid"):
-        lines.append(rec["message"])
-    elif rec["failed_step"] is not None:
-        step = rec["plan"][rec["failed_step"]] if rec["failed_step"] < len(rec["plan"]) else ""
-        lines.append(f"failed at step {rec['failed_step'] + 1} of {len(rec['plan'])}: {step}")
+    head = grade.result_text(rec)
+    lines = [f"{head}: {grade.failed_line(rec)}" if rec["failed_step"] is not None else head]
+    if rec["error_type"] and rec["message"]:
         lines.append(f"error: {rec['error_type']}: {rec['message']}")
-        if rec.get("detail"):
-            lines.append(f"detail: {rec['detail']}")
-    elif not rec["plan"]:
-        lines.append("empty plan: no action lines for this task")
-    else:
-        lines.append("the plan ran to its end without reaching the goal")
-    unmet = grade.unmet_text(rec["goal_status"], labels)
+    if rec.get("detail"):
+        lines.append(f"detail: {rec['detail']}")
+    unmet = grade.unmet_text(rec["goal_status"], rec.get("goal_labels", {}))
     if unmet:
         lines.append("unmet goals: " + unmet)
     return "\n".join(lines)
@@ -206,11 +198,10 @@ def gradescope_results(report: dict, tasks: Sequence, points: float = 100.0, pro
     tests = []
     for number, rec in enumerate(report["tasks"], 1):
         task = by_id[rec["task_id"]]
-        labels = {key: prompts.goal_label(task.scene, key) for key in task.goal}
         tests.append({"name": f"{rec['task_id']}: {goal_in_short(task)}", "number": str(number),
                       "score": round(share if rec["success"] else 0.0, 4), "max_score": round(share, 4),
                       "status": "passed" if rec["success"] else "failed",
-                      "output": _task_output(rec, labels), "visibility": "visible"})
+                      "output": _task_output(rec), "visibility": "visible"})
     notes = list(problems) + [f"line {p['line']}: {p['message']}" if p.get("line") else p["message"]
                               for p in report["problems"]]
     overall = report["summary"]["overall"]

@@ -46,7 +46,7 @@ import pages
 import prompts
 from kit import write_atomic
 from llm import ScriptedBackend
-from pages import md, plain, visible
+from pages import md, visible
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
 
 
@@ -267,7 +267,8 @@ def percent_text(value: float | None) -> str:
     return "-" if value is None else f"{value:.2f}"
 
 
-def _result_text(rec: dict) -> str:
+def result_text(rec: dict) -> str:
+    """A task record's outcome in words: success, empty plan, failed at step K of N, not run ..."""
     if rec["status"] != "graded":
         return rec["status"]
     if rec["success"]:
@@ -281,7 +282,8 @@ def _result_text(rec: dict) -> str:
     return f"failed at step {rec['failed_step'] + 1} of {len(rec['plan'])}"
 
 
-def _failed_line(rec: dict) -> str:
+def failed_line(rec: dict) -> str:
+    """The plan line a record failed at ('' when none)."""
     failed, plan = rec["failed_step"], rec["plan"]
     return plan[failed] if failed is not None and failed < len(plan) else ""
 
@@ -332,7 +334,7 @@ def render_markdown(report: dict, cell=md) -> str:
             "| task | set | min steps | result | GCR % | failing step | error | message | unmet goals (met/required) |",
             "| --- | --- | ---: | --- | ---: | --- | --- | --- | --- |"]
     for rec in report["tasks"]:
-        step = cell(_failed_line(rec), 120)
+        step = cell(failed_line(rec), 120)
         notes = [rec["message"] or "", f"({rec['detail']})" if rec.get("detail") else ""]
         if rec["dropped"] and rec["kind"] == "output":
             shown = "; ".join(_dropped_sample(rec))
@@ -347,7 +349,7 @@ def render_markdown(report: dict, cell=md) -> str:
                          f"planner cuts a run-on answer)")
         note = " ".join(n for n in notes if n)
         out.append(f"| {cell(rec['task_id'], 80)} | {cell(rec['dataset'])} | {rec['min_steps']} "
-                   f"| {_result_text(rec)} | {100 * rec['gcr']:.1f} | {step} | {cell(rec['error_type'] or '')} "
+                   f"| {result_text(rec)} | {100 * rec['gcr']:.1f} | {step} | {cell(rec['error_type'] or '')} "
                    f"| {cell(note, 500)} | {cell(unmet_text(rec['goal_status'], rec.get('goal_labels', {})))} |")
     return "\n".join(out) + "\n"
 
