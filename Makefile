@@ -10,6 +10,8 @@ PY     := $(VENV)/bin/python
 # LLAVA_BUILD=OFF skips llama-cpp-python's multimodal library (mtmd), which the kit never loads.
 LLAMA_CMAKE_ARGS ?= -DGGML_NATIVE=OFF -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON -DGGML_BMI2=ON -DLLAVA_BUILD=OFF
 PYTEST_ARGS ?=
+# pytest-xdist workers for `make test` and `make test-fast`: auto is one per CPU.
+PYTEST_WORKERS ?= auto
 # The model `make model` fetches (fetch.py MODELS): smollm2-135m, or gemma3-270m (Gemma Terms of Use).
 MODEL ?= smollm2-135m
 
@@ -42,12 +44,14 @@ default-model: | $(PY)
 peers: | $(PY)
 	$(PY) bench/vh_peers.py fetch
 
+# The whole suite, on every CPU: pytest-xdist hands out whole modules, the slow ones first
+# (tests/conftest.py). PYTEST_WORKERS=0 runs it in this process.
 test: install default-model peers
-	$(PY) -m pytest $(PYTEST_ARGS)
+	$(PY) -m pytest -n $(PYTEST_WORKERS) --dist loadscope --no-loadscope-reorder $(PYTEST_ARGS)
 
-# The fast tier: every test that loads no model and runs no whole pipeline (no model, no network).
+# The fast tier: no model, no network, no whole pipeline or shipped row (deselects model, peers, e2e).
 test-fast: install
-	MLDT_TEST_FAST=1 $(PY) -m pytest -m "not model and not e2e" $(PYTEST_ARGS)
+	MLDT_TEST_FAST=1 $(PY) -m pytest -n $(PYTEST_WORKERS) --dist worksteal -m "not model and not peers and not e2e" $(PYTEST_ARGS)
 
 reproduce: install default-model
 	$(VENV)/bin/mldt reproduce $(if $(LIVE),--live --ship --model $(MODEL) $(if $(DATASETS),--datasets $(DATASETS),),) $(if $(LIMIT),--limit $(LIMIT),) $(if $(ROWS),--rows $(ROWS),) $(if $(METHODS),--methods $(METHODS),) $(if $(PARALLEL),--parallel $(PARALLEL),) $(if $(SHARD),--shard $(SHARD),)

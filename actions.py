@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from typing import Callable
 
-from rules import _EMPTY, _HANDS, CARRY_TO_NEW_ROOM, PLACEMENT_CHECKS, STANDUP_LEAVES_SEAT, UNITY, Fail, State
+from rules import CARRY_TO_NEW_ROOM, EMPTY, HANDS, PLACEMENT_CHECKS, STANDUP_LEAVES_SEAT, UNITY, Fail, State
 
 SIT_CAPACITY = {"chair": 1, "couch": 4, "bed": 4, "sofa": 4, "loveseat": 2, "toilet": 1,
                 "pianobench": 2, "bench": 2}
@@ -62,7 +62,7 @@ def _walk_effects(st: State, target: int, room: int) -> None:
         for parent in list(st.targets(target, "INSIDE")):
             if not st.is_room(parent):
                 st.add_close(char, parent)
-        for part in st.scene._body_parts:
+        for part in st.scene.body_parts:
             st.add_close(char, part)
     for obj in st.held():
         st.clear_edges(obj, ("INSIDE", "CLOSE", "FACING"))
@@ -150,7 +150,7 @@ def remembered_support(st: State, obj: int, mldt: bool = False) -> tuple[int, st
     construction, so the choice is deterministic and, on EAI's 518 programs, VirtualHome's. `mldt`
     keeps the kit's earlier rule (the first in edge order), so that its shipped rows replay unchanged."""
     for rel in ("ON", "INSIDE", "CLOSE"):
-        now, original = st.targets(obj, rel), st.scene._out[rel].get(obj, _EMPTY)
+        now, original = st.targets(obj, rel), st.scene.out_edges[rel].get(obj, EMPTY)
         if mldt:
             found = next((x for x in now if not st.is_room(x)), None)
             if found is not None:
@@ -259,7 +259,7 @@ def plugout(st: State, ids, mldt: bool) -> Fail | None:
 # ---- putting things down ----------------------------------------------------------------------------
 
 def _put(st: State, obj: int, dest: int, rel: str) -> None:
-    for hand in _HANDS:
+    for hand in HANDS:
         st.remove_edge(st.char, hand, obj)
     st.add_close(st.char, dest)
     st.add_close(obj, dest)
@@ -277,6 +277,20 @@ def _misplaced(st: State, obj: int, dest: int) -> Fail | None:
     if PLACEMENT_CHECKS in st.options and st.holding(dest):
         return Fail("A", f"{st.label(dest)} is held by {st.label(st.char)}")
     return None
+
+
+def _rests_in(st: State, obj: int, container: int) -> bool:
+    """Whether `obj` is `container` or rests on or in it through a chain of ON/INSIDE edges. Pour
+    nests a held object in another held one, so `_misplaced` does not cover it."""
+    todo, seen = [obj], set()
+    while todo:
+        x = todo.pop()
+        if x == container:
+            return True
+        if x not in seen and not st.is_room(x):
+            seen.add(x)
+            todo.extend(t for rel in ("ON", "INSIDE") for t in st.targets(x, rel))
+    return False
 
 
 def putback(st: State, ids, mldt: bool) -> Fail | None:
@@ -335,7 +349,7 @@ def drop(st: State, ids, mldt: bool) -> Fail | None:
     (obj,) = ids
     if not st.holding(obj):
         return _not_holding(st, obj)
-    for hand in _HANDS:
+    for hand in HANDS:
         st.remove_edge(st.char, hand, obj)
     room = st.room_of(st.char)
     if room is not None:
@@ -454,7 +468,7 @@ def puton(st: State, ids, mldt: bool) -> Fail | None:
     if "CLOTHES" not in st.props(x):
         return Fail("A", f"{st.label(x)} is not clothes")
     st.add_edge(x, "ON", st.char)
-    for hand in _HANDS:
+    for hand in HANDS:
         st.remove_edge(st.char, hand, x)
     return None
 
@@ -513,9 +527,11 @@ def pour(st: State, ids, mldt: bool) -> Fail | None:
         return _not_holding(st, src)
     if not st.is_close(dst):
         return _not_close(st, dst)
+    if PLACEMENT_CHECKS in st.options and _rests_in(st, dst, src):
+        return Fail("A", f"{st.label(dst)} is {st.label(src)} or inside it: pouring would nest it in itself")
     st.add_edge(src, "INSIDE", dst)
     if st.cls(src) == "water":
-        for hand in _HANDS:
+        for hand in HANDS:
             st.remove_edge(st.char, hand, src)
     return None
 

@@ -133,14 +133,16 @@ def build_layout(name: str) -> dict:
 
 
 @lru_cache(maxsize=None)
-def _layout_json(name: str) -> dict:
+def cached_layout(name: str) -> dict:
+    """`build_layout(name)`, built once: shared, so callers must not change it."""
     return build_layout(name)
 
 
 @lru_cache(maxsize=None)
-def _layout_index(name: str) -> dict:
-    """Ids by class, the room of each piece of furniture, and the largest id of a layout."""
-    layout = _layout_json(name)
+def layout_index(name: str) -> dict:
+    """Ids by class, the room of each piece of furniture, and the largest id of a layout (shared, as
+    `cached_layout`)."""
+    layout = cached_layout(name)
     by_class: dict[str, list[int]] = {}
     for node in layout["nodes"]:
         by_class.setdefault(node["class_name"], []).append(node["id"])

@@ -15,21 +15,15 @@ import warnings
 
 import kit
 
-COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "eval_cli", "shards", "reproduce", "corpus", "tune", "course", "tracing"]
+COMMAND_MODULES = ["datagen", "lidpickle", "mldt", "backends", "runs", "reproduce", "tuning.corpus",
+                   "tuning.tune", "course", "tracing"]
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="mldt", description="MLDT reproduction kit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as err:
-            if err.name == name:      # that part of the kit is not there yet
-                continue
-            raise
-        if hasattr(module, "register"):
-            module.register(sub)
+        importlib.import_module(name).register(sub)
     return parser
 
 

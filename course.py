@@ -21,7 +21,7 @@ from typing import Sequence
 import datagen
 import evaluate
 import grade
-import llm
+from backends import llm
 import pages
 import plugins
 import sim

@@ -29,9 +29,8 @@ from pathlib import Path
 from kit import DATA_DIR, DATASET_NAMES, DATASETS, write_atomic
 import oracle
 import sim
-from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES,
-                        LAYOUT_SEED, ROOMS, SURFACE_CLASSES, TRAINING_LAYOUTS, _layout_index,
-                        _layout_json, build_layout, make_node)
+from apartments import (CLASS_INFO, HELDOUT_LAYOUTS, LAYOUT_NAMES, LAYOUT_SEED, ROOMS, SURFACE_CLASSES,
+                        TRAINING_LAYOUTS, build_layout, cached_layout, layout_index, make_node)
 
 GENERATOR_VERSION = "1"
 SPLITS = ("test", "pool", "train")
@@ -245,7 +244,7 @@ def scene_census(rng: random.Random, plan) -> list[tuple[str, int]]:
 def place_objects(rng: random.Random, layout_name: str, plan) -> tuple[list[list], list[list]]:
     """The task's objects as [id, class] (ids above the furniture) and their edges: INSIDE room,
     then ON surface or INSIDE container, then CLOSE both ways with that surface or container."""
-    index = _layout_index(layout_name)
+    index = layout_index(layout_name)
     by_class, room_of = index["by_class"], index["room_of"]
     goal_target = {cls: target for target, group in plan for cls, _ in group}
     objects, edges = [], []
@@ -275,7 +274,7 @@ def place_objects(rng: random.Random, layout_name: str, plan) -> tuple[list[list
 
 def task_graph(record: dict) -> dict:
     """The task's initial VirtualHome graph: its layout plus its objects."""
-    layout = _layout_json(record["layout"])
+    layout = cached_layout(record["layout"])
     edges = layout["edges"] + [{"from_id": a, "relation_type": r, "to_id": b}
                                for a, r, b in record["edges"]]
     return {"nodes": layout["nodes"] + [make_node(i, cls) for i, cls in record["objects"]],
@@ -288,7 +287,7 @@ def make_record(dataset: str, seed: int, style: dict, layouts: tuple[str, ...],
     rng = random.Random(seed)
     layout = rng.choice(layouts)
     plan = sample_novel_plan(rng, style) if novel else sample_goal_plan(rng, style)
-    target_ids = {t: _layout_index(layout)["by_class"][t][0] for t in TARGETS}
+    target_ids = {t: layout_index(layout)["by_class"][t][0] for t in TARGETS}
     goal = goal_dict(rng, plan, target_ids)
     objects, edges = place_objects(rng, layout, plan)
     record = {"dataset": dataset, "layout": layout, "objects": objects, "edges": edges,
@@ -307,7 +306,7 @@ def long_goal(rng: random.Random, record: dict) -> dict[str, int] | None:
     spare objects. Each object is counted at its innermost location: our graphs list an object's
     room edge first, so a literal first-INSIDE-edge scan would find only rooms and never set an
     occupied target aside, which is what that step is for."""
-    class_of = {n["id"]: n["class_name"] for n in _layout_json(record["layout"])["nodes"]}
+    class_of = {n["id"]: n["class_name"] for n in cached_layout(record["layout"])["nodes"]}
     class_of.update(record["objects"])
     parents: dict[int, list[int]] = {}
     for a, relation, b in record["edges"]:
@@ -323,7 +322,7 @@ def long_goal(rng: random.Random, record: dict) -> dict[str, int] | None:
         if class_of[parent] in LONG_LOCATIONS:
             counts[cls] = counts.get(cls, 0) + 1
             occupied.add(parent)
-    by_class = _layout_index(record["layout"])["by_class"]
+    by_class = layout_index(record["layout"])["by_class"]
     candidates = {t: [i for i in by_class[t] if i not in occupied] for t in LONG_TARGETS}
     candidates = {t: ids for t, ids in candidates.items() if ids}
     used = sum(n for key, n in record["goal"].items() if key.split("_")[0] in ("on", "inside"))

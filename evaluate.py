@@ -14,14 +14,14 @@ that differs. Only the timings in a record (`NON_DETERMINISTIC`) vary between ru
 A `PromptTooLong` from the backend has no counterpart in the paper: the task is recorded as not
 executable and unsuccessful with error type `prompt_too_long` and an empty plan, and the run goes on.
 
-The metrics of records are in metrics.py; the `mldt eval` command is in eval_cli.py.
+The metrics of records are in report.py; a run's name, settings and shards, and the `mldt eval`
+command, are in runs.py.
 """
 from __future__ import annotations
 
 import dataclasses
 import json
 import os
-import re
 import shutil
 import subprocess
 import sys
@@ -33,13 +33,13 @@ from typing import Any, Callable, Iterable, Mapping, Sequence
 import backends
 import datagen
 import fetch
-import llm
+from backends import llm
 import mldt
 import plugins
 import sim
 from kit import DATASETS  # noqa: F401  (part of this module's contract)
-from kit import RESULTS_DIR, ROOT, sha256_text, write_atomic
-from llm import PromptTooLong
+from kit import RESULTS_DIR, ROOT, canonical_json, sha256_text, write_atomic
+from backends.llm import PromptTooLong
 
 RUNS_DIR = RESULTS_DIR / "runs"
 RECORD_SCHEMA = 2          # 2: records gain `detail` (schema-1 records, without it, still read)
@@ -60,10 +60,6 @@ class RunError(Exception):
 
 
 # ----------------------------------------------------------------------------- checksums & files
-
-def canonical_json(obj: Any) -> str:
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
-
 
 def task_sha256(task) -> str:
     """Checksum of everything that defines a task: id, dataset, goal, min-steps, initial graph."""
@@ -410,7 +406,7 @@ def run(tasks: Sequence, planner, backend, run_dir: str | os.PathLike, settings:
     may change on resumption). `order` sorts the tasks still to do (e.g. by first prompt, so that
     consecutive prompts share a prefix in the model's KV cache); records are keyed by task id, so
     the order never changes a number. `parallel` tasks are planned at once, in threads (`_planned`):
-    the backend must take concurrent calls (llm_batch.BatchedLlamaBackend batches them), and the
+    the backend must take concurrent calls (batched.BatchedLlamaBackend batches them), and the
     records are the sequential run's, written in the same order."""
     if not isinstance(parallel, int) or parallel < 1:
         raise RunError(f"parallel must be a whole number >= 1, not {parallel!r}")
@@ -670,44 +666,11 @@ def prompt_order(tasks: Sequence, planner, backend) -> Callable[[Any], Any]:
 DEFAULT_MODEL = fetch.DEFAULT_MODEL
 
 
-def safe_name(model_id: str) -> str:
-    """A served model's id as part of a folder name: without a trailing `.gguf`, each run of characters
-    other than ASCII letters, digits, `.`, `_` and `-` (a `/` among them) as one `_`, and no leading
-    `.` (`models/X.gguf` -> `models_X`, `org/name` -> `org_name`)."""
-    stem = model_id[:-5] if model_id.endswith(".gguf") else model_id
-    return re.sub(r"[^A-Za-z0-9._-]+", "_", stem).lstrip(".") or "_"
-
-
-def run_name(method: str, model: str | None, adapter: str | None, demos: int, grammar: bool,
-             rules: str, replay: bool = False, uses_model: bool = True, http: bool = False) -> str:
-    """The default run directory name: results/runs/<name>/<dataset> (a planner that uses no model,
-    the oracle or a plugin with `uses_model = False`, is named by the method alone). With `http`,
-    `model` is the id a server lists (HTTPBackend's identity), named by `safe_name`, and `-http` ends it."""
-    if method == "oracle" or not uses_model:
-        parts = [method]
-    elif http:
-        parts = [method, safe_name(model)] + ([Path(adapter).stem] if adapter else []) + [f"n{demos}"] \
-            + (["grammar"] if grammar else []) + ["http"]
-    else:
-        stem = Path(model or DEFAULT_MODEL).name
-        parts = [method, stem[:-5] if stem.endswith(".gguf") else stem]
-        if adapter:
-            parts.append(Path(adapter).stem)
-        parts.append(f"n{demos}")
-        if grammar:
-            parts.append("grammar")
-        if replay:
-            parts.append("replay")
-    if rules != "mldt":
-        parts.append(rules)
-    return "-".join(parts)
-
-
 def open_model(method: str, model: str | None, adapter: str | None = None, replay: str | None = None,
                settings: dict | None = None, parallel: int = 1):
     """The backend for a method: None for the oracle, a transcript replay, or a live model; `settings`
     go to the backend (backends.open_backend), and its identity in the run's manifest records them.
-    `parallel` > 1: a local model decodes that many calls at once (llm_batch.py)."""
+    `parallel` > 1: a local model decodes that many calls at once (batched.py)."""
     if method == "oracle":
         return None
     settings = dict(settings or {})
@@ -720,67 +683,3 @@ def open_model(method: str, model: str | None, adapter: str | None = None, repla
         match = {name: value for name, value in (("model", model), ("adapter", adapter)) if value}
         return backends.open_backend(f"replay:{replay}", **match, **settings)
     return backends.open_backend(model or DEFAULT_MODEL, **({"adapter": adapter} if adapter else {}), **settings)
-
-
-def eval_settings(dataset: str, method: str, demos: int, grammar: bool, rules: str, limit: int | None,
-                  all_tasks: Sequence, model: str | None, adapter: str | None,
-                  rule_options: Iterable[str] | None = None) -> dict:
-    """The settings a run's manifest holds (the backend adds its own identity: model, sha256...);
-    `rule_options` None: the rule set's defaults."""
-    options = sim.DEFAULT_OPTIONS[rules] if rule_options is None else rule_options
-    return {"dataset": dataset, "split": "test", "tasks": len(all_tasks), "method": method, "demos": demos,
-            "grammar": bool(grammar), "rules": rules, "rule_options": sorted(options), "limit": limit,
-            "model": None if method == "oracle" else Path(model or DEFAULT_MODEL).name,
-            "adapter": Path(adapter).name if adapter else None,
-            "dataset_sha256": tasks_sha256(all_tasks)}
-
-
-def parse_shard(text: str) -> tuple[int, int]:
-    """(I, N) from "I/N", with 1 <= I <= N; a RunError saying what to write otherwise."""
-    part, _, count = str(text).partition("/")
-    if not (part.isascii() and count.isascii() and part.isdigit() and count.isdigit()) \
-            or not 1 <= int(part) <= int(count):
-        raise RunError(f"--shard {text!r}: write I/N with 1 <= I <= N, e.g. --shard 2/4")
-    return int(part), int(count)
-
-
-def shard_tasks(tasks: Sequence, shard: tuple[int, int]) -> list:
-    """The tasks of shard (I, N) (shards.py): every N-th task in task-id order, from the I-th."""
-    part, count = shard
-    return sorted(tasks, key=lambda task: task.task_id)[part - 1::count]
-
-
-def evaluate_dataset(dataset: str, method: str, backend, run_dir: Path, *, demos: int = 0,
-                     grammar: bool = False, rules: str = "mldt", limit: int | None = None,
-                     model: str | None = None, adapter: str | None = None, order: bool = True,
-                     progress: bool = True, load: Callable[[str], Sequence] | None = None,
-                     planner=None, stop_when_decided: bool = False,
-                     shard: tuple[int, int] | None = None, parallel: int = 1,
-                     rule_options: Iterable[str] | None = None) -> list[dict]:
-    """Load a test set (`load(dataset)`, default datagen's test split), make the planner (or take
-    the given one, e.g. a plugin from `plugins.load_planner`) and run it (resumable) into `run_dir`.
-    `stop_when_decided`: the kit's planners stop generating once the outcome under `rules` is
-    decided (mldt.py), which gives the same scores for a fraction of the calls and tokens.
-    `shard` (I, N): only that part of the tasks (`shard_tasks`; shards.py merges the parts).
-    `parallel`: tasks planned at once (see `run`). `rule_options`: the options of `rules` the run
-    scores (and decides) with, recorded in its manifest (None: the rule set's defaults)."""
-    if load is None:
-        load = datagen.load_tasks
-    all_tasks = list(load(dataset))
-    tasks = all_tasks[:limit]
-    settings = eval_settings(dataset, method, demos, grammar, rules, limit, all_tasks, model, adapter, rule_options)
-    if backend is None:
-        settings["model"] = None         # the oracle, or a plugin that uses no model
-    if shard is not None:
-        tasks = shard_tasks(tasks, shard)
-        settings["shard"] = f"{shard[0]}/{shard[1]}"
-    if planner is None:
-        options = {"stop_when_decided": rules, "decided_options": settings["rule_options"]} \
-            if stop_when_decided and method != "oracle" else {}
-        planner = mldt.make_planner(method, demos=demos, grammar=grammar, **options)
-    else:
-        settings["plugin"] = planner.identity if isinstance(planner, plugins.PluginPlanner) \
-            else plugins.plugin_identity(planner)               # changed student code: resume refused
-    key = prompt_order(tasks, planner, backend) if order and backend is not None else None
-    return run(tasks, planner, backend, run_dir, settings, order=key, progress=progress,
-               label=f"{dataset}/{method}", parallel=parallel, known=all_tasks)

@@ -7,7 +7,7 @@
 
 Each task gets executable, success, goal-condition recall, the first failing step with its error type
 and message, and the unmet goal predicates; the summary gives SR, Exe and GCR overall, by dataset
-and by min-step bin (metrics.py, so grades and runs agree). A task's record is made by
+and by min-step bin (report.py's metrics, so grades and runs agree). A task's record is made by
 `evaluate.run_task`, which records `mldt eval`'s tasks, so it has a run record's fields. Reports are
 JSON and Markdown, byte-identical for the same submission: sorted keys, no timings or timestamps, the
 file named by its file name.
@@ -40,12 +40,12 @@ from typing import Any, Sequence
 
 import datagen
 import evaluate
-import metrics
+from report import metrics, min_step_bins
 import mldt
 import pages
 import prompts
 from kit import write_atomic
-from llm import ScriptedBackend
+from backends.llm import ScriptedBackend
 from pages import md, visible
 from submission import LIMITS, Entry, Limits, Problem, Submission, SubmissionError, read_submission
 
@@ -78,27 +78,23 @@ def _split_answers(text: str, marker: str) -> list[str]:
 def plan_from_output(parts: Sequence[str], method: str,
                      is_list: bool = False) -> tuple[list[str], list[str], int]:
     """Script lines, dropped lines and the number of lines cut off, from an `output`, parsed as
-    `method`'s planner parses its calls (each answer stripped, cut, then `prompts.parse_actions`).
+    `method`'s planner parses its calls (`prompts.read_answer`: stripped, cut, `parse_actions`).
 
     A list holds one model answer per call, each cut where a run-on answer repeats the prompt (at
     `# key object location:` for goal-level formats, `# task:` for action-level ones). A single string
     is one answer for embodied/react; for mldt-task, mldt and mldt-goal it is the answers of all calls
     concatenated, and those marker lines separate the answers."""
     marker = prompts.GOAL_MARKER if OUTPUT_FORMATS[method] == "goal" else prompts.ACTION_MARKER
-    if is_list or method in SINGLE_CALL:
-        answers = [part.strip() for part in parts]
-    else:
-        answers = [a.strip() for part in parts for a in _split_answers(part, marker)]
+    answers = parts if is_list or method in SINGLE_CALL else \
+        [answer for part in parts for answer in _split_answers(part, marker)]
     plan: list[str] = []
     dropped: list[str] = []
     cut = 0
     for answer in answers:
-        kept, truncated = prompts.truncate(answer, marker)
-        if truncated:
-            cut += sum(1 for line in answer[len(kept):].split("\n") if line.strip())
-        lines, rest = prompts.parse_actions(kept)
-        plan += lines
-        dropped += rest
+        read = prompts.read_answer(answer, marker, prompts.parse_actions)
+        plan += read.parsed
+        dropped += read.dropped
+        cut += sum(1 for line in read.cut.split("\n") if line.strip())
     return plan, dropped, cut
 
 
@@ -211,9 +207,9 @@ def _finite(value: Any) -> Any:
 
 
 def summary_row(records: Sequence[dict]) -> dict:
-    """SR, Exe and GCR (metrics.py's definitions, percent) plus how many tasks were graded,
+    """SR, Exe and GCR (report.metrics' definitions, percent) plus how many tasks were graded,
     missing or invalid, and tasks per error type."""
-    m = metrics.metrics(records)
+    m = metrics(records)
     row = {k: _finite(m[k]) for k in ("n", "success", "executable", "sr", "exe", "gcr", "gcr_mean")}
     row["errors"] = m["errors"]
     for status in ("graded", "missing", "invalid"):
@@ -223,7 +219,7 @@ def summary_row(records: Sequence[dict]) -> dict:
 
 def summarize(records: Sequence[dict]) -> dict:
     datasets = list(dict.fromkeys(r["dataset"] for r in records))
-    bins = [{"bin": label, **summary_row(inside)} for label, _, inside in metrics.min_step_bins(records)]
+    bins = [{"bin": label, **summary_row(inside)} for label, _, inside in min_step_bins(records)]
     return {"overall": summary_row(records),
             "by_dataset": {d: summary_row([r for r in records if r["dataset"] == d]) for d in datasets},
             "by_min_steps": bins}

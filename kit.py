@@ -1,6 +1,6 @@
 """The kit's shared facts, each in one place: where things are, the test sets (and the paper's names
-for them) and the methods, and the file helpers every module uses (checksums, atomic writes, staged
-folders).
+for them) and the methods, and the helpers every module uses (canonical JSON, checksums, atomic
+writes, staged folders).
 
 Every other module imports these from here; this module imports nothing of the kit.
 """
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import os
 import shutil
 import sys
@@ -32,6 +33,15 @@ def warn(message) -> None:
 
 def sha256_text(text: str) -> str:
     return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+
+def canonical_json(value) -> str:
+    """The one JSON form the kit hashes and writes records in: sorted keys, no spaces, UTF-8 as is."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False)
+
+
+def sha256_json(value) -> str:
+    return sha256_text(canonical_json(value))
 
 
 def sha256_file(path: Path, chunk: int = 1 << 20) -> str:

@@ -16,17 +16,11 @@ builds the kit's own, one per paper mode:
 Planning is open loop, as in the paper: every task-level call first (subgoal by subgoal), then one
 action-level call per subtask in order, and nothing is executed until the whole plan exists.
 
-`stop_when_decided=RULES` (the live run's setting, off by default) saves the calls and tokens that
-cannot change the result. The executor stops a plan at its first failing step, at the step where
-the goal holds, or at MAX_EPISODE_LENGTH steps (sim.execute), so once the plan written so far ends
-in one of those, nothing after it is ever executed: a long answer (Embodied, ReAct, MLDT-task) is
-cut at the first newline after which its plan is decided (llm.Until), and no further call is made.
-MLDT then asks subgoal by subgoal (task level, then its subtasks' action calls), which yields the
-same calls in another order. Success, executability, the failing step and its error, and
-goal-condition recall are exactly those of the full answers (tests/test_mldt.py checks this); the
-raw texts are their beginnings, and the calls and tokens counted are the ones made. Prompts
-and parsing are `prompts.py`'s; demos (N=3 is the paper's MLDT-ft and GPT setting) come from the
-pools of `demos.py`, loaded only for the levels a method uses. `reference_outputs(task, method)` gives
+`stop_when_decided=RULES` stops once the plan written so far can no longer change its outcome under
+those rules (its last step fails, the goal holds, or it is MAX_EPISODE_LENGTH long): a long answer
+is cut at that newline (llm.Until) and no further call is made, which gives the scores of the full
+answers for fewer calls and tokens (docs/interfaces.md). Prompts, parsing and demo pools (N=3 is
+the paper's MLDT-ft and GPT setting) are `prompts.py`'s. `reference_outputs(task, method)` gives
 each call's prompt with the answer a perfect model would write (rendered from the sim oracle);
 `build_demo_pools` turns those into demo pools, and `mldt demos` writes them to `data/demos/`.
 
@@ -35,18 +29,14 @@ factory so that `make_planner` (and the command line) can build it by name.
 """
 from __future__ import annotations
 
-import hashlib
-import itertools
-import json
 import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Iterable, Mapping, Sequence
 
 import datagen
-import demos as demo_store
-import grammar
-import llm
+from backends import grammar
+from backends.compat import DecidedKeys
 import oracle
 import prompts as P
 import sim
@@ -66,17 +56,13 @@ LEVELS = GOAL_LEVELS + ("action",)
 # tighter bound for ReAct on LongTasks with 3 demos (prompts up to ~5,700 tokens): llama.cpp stops
 # there. Override per planner with max_tokens= (an int for every level, or a per-level dict).
 MAX_TOKENS = {"embodied": 4096, "react": 8192, "goal-action": 4096, "task": 4096, "action": 256}
-# Stop sequences: the paper cuts the answer at the first of these markers (prompts.truncate), so
+# Stop sequences: the paper cuts the answer at the first of these markers (prompts.read_answer), so
 # stopping generation there gives the same parsed plan and saves the decode time of the run-on.
 STOP = {"embodied": (P.GOAL_MARKER,), "react": (P.GOAL_MARKER,), "goal-action": (P.GOAL_MARKER,),
         "task": (P.GOAL_MARKER,), "action": (P.ACTION_MARKER,)}
 # Levels whose answers stop_when_decided cuts while they are written: the long ones. Action-level
 # answers are a few lines (capped at 256 tokens), so they are left whole and keep their transcript keys.
 CUT_LEVELS = ("embodied", "react", "goal-action")
-# Names the stop_when_decided rule in transcript keys. v2 names the rule set's options too (a v1 name
-# named only the rule set, so its cuts were made under whatever options that set had then); replays
-# re-cut what a v1 name recorded (llm.Until.earlier).
-DECIDED_CHECK = "decided-v2"
 # Which pool each level of each method retrieves demos from (the paper's files without `.json`).
 METHOD_POOLS = {"embodied": {"embodied": "embodied"}, "react": {"react": "react"},
                 "mldt-task": {"goal-action": "goal-action"},
@@ -100,7 +86,7 @@ class PlanResult:
                         marker: str = P.GOAL_MARKER) -> "PlanResult":
         """The plan of one model answer (`backend.complete(prompt, ...)`), read as the kit's planners
         read theirs (P.read_answer: cut at `marker`, then script lines), with the call recorded."""
-        plan, dropped, _ = P.read_answer(completion.text, prompt, marker, parse_actions)
+        plan, dropped, _ = P.read_answer(completion.text, marker, parse_actions, prompt)
         output = {"level": level, "prompt": prompt, "text": completion.text, "tokens_in": completion.tokens_in,
                   "tokens_out": completion.tokens_out, "seconds": completion.seconds,
                   "finish_reason": completion.finish_reason, "key": completion.key}
@@ -163,7 +149,7 @@ class LLMPlanner:
                 out["decided_options"] = list(self.decided_options)
         if self.demos:
             out["demo_retrieval"] = {
-                "scorer": demo_store.SCORER, "tie_break": demo_store.TIE_BREAK,
+                "scorer": P.SCORER, "tie_break": P.TIE_BREAK,
                 "pools": {pool: self._pool(pool).sha256 for pool in sorted(set(self.pools.values()))}}
         return out
 
@@ -211,25 +197,26 @@ class LLMPlanner:
         decided, until = self._decider(task)
         plan: list[str] = []
 
-        def ask(level, unit, header, body, marker, parse):
+        def ask(level, unit, header, render, marker, parse):
+            """One call: `render(demos)` is its prompt, with the demos retrieved for `unit`."""
             pool = self.pools[level]
             query = P.match_task(unit) if level == "action" else P.match_goal(unit)
-            shown = self._pool(pool).top(query, self.demos) if self.demos else []
-            prompt = header + P.insert_demos(shown) + body
-            reply = respond(level, prompt, unit, until(level, marker, parse, plan))
-            parsed, dropped, truncated = P.read_answer(reply["text"], prompt, marker, parse)
+            prompt = render(self._pool(pool).top(query, self.demos) if self.demos else [])
+            reply = respond(level, prompt, unit, until(level, prompt, marker, parse, plan))
+            parsed, dropped, cut = P.read_answer(reply["text"], marker, parse, prompt)
             outputs.append({"level": level, "prompt": prompt, **reply, "unit": unit, "pool": pool,
-                            "header": header, "truncated": truncated, "parsed": parsed,
+                            "header": header, "truncated": bool(cut), "parsed": parsed,
                             "dropped": dropped})
             return parsed
 
         def goal_call(level, header, unit, parse):
-            body = P.goal_body(P.location_line(scene, unit, self.location_order), unit)
-            return ask(level, unit, header, body, P.GOAL_MARKER, parse)
+            location = P.location_line(scene, unit, self.location_order)
+            return ask(level, unit, header, lambda demos: P.goal_prompt(header, location, unit, demos),
+                       P.GOAL_MARKER, parse)
 
         def action_call(subtask):
-            return ask("action", subtask, P.action_header(), P.action_body(subtask), P.ACTION_MARKER,
-                       parse_actions)
+            return ask("action", subtask, P.action_header(), lambda demos: P.action_prompt(subtask, demos),
+                       P.ACTION_MARKER, parse_actions)
 
         full = P.full_goal(text, self.trailing_comma)
         if self.method in ("embodied", "react"):
@@ -258,12 +245,14 @@ class LLMPlanner:
         return plan, outputs
 
     def _decider(self, task):
-        """decided(plan) and until(level, marker, parse, plan so far) for stop_when_decided: whether
-        the executor's outcome of a plan can no longer change, and the llm.Until that cuts an answer
-        of a CUT_LEVELS level there (None elsewhere and when the option is off)."""
+        """decided(plan) and until(level, prompt, marker, parse, plan so far) for stop_when_decided:
+        whether the executor's outcome of a plan can no longer change, and the llm.Until that cuts
+        an answer of a CUT_LEVELS level there (None elsewhere and when the option is off)."""
         rules = self.stop_when_decided
         if not rules:
             return (lambda plan: False), (lambda *_: None)
+        options = self.decided_options if self.decided_options is not None else sorted(sim.DEFAULT_OPTIONS[rules])
+        keys = DecidedKeys(rules, options, sim.OPTIONS, task.goal, task.scene.to_graph())
 
         def decided(plan: list[str]) -> bool:
             if len(plan) >= sim.MAX_EPISODE_LENGTH:
@@ -271,26 +260,17 @@ class LLMPlanner:
             execution = sim.execute(task.scene, plan, task.goal, rules=rules, options=options)
             return not execution.executable or execution.success
 
-        def until(level, marker, parse, before):
+        def until(level, prompt, marker, parse, before):
             if level not in CUT_LEVELS:
                 return None
             before = list(before)
-            fields = {"rules": rules, "level": level, "goal": task.goal, "graph": context, "plan": before}
-            name, *earlier = (_sha256_json(named) for named in
-                              [{"check": DECIDED_CHECK, "options": options, **fields}, {"check": "decided-v1", **fields}]
-                              + [{"check": DECIDED_CHECK, "options": other, **fields} for other in others])
-            return llm.Until(name, lambda text: decided(before + parse(P.truncate(text.strip(), marker)[0])[0]),
-                             earlier=tuple(earlier))
+            return keys.until(level, before,
+                              lambda text: decided(before + P.read_answer(text, marker, parse, prompt).parsed))
 
-        context = _sha256_json(task.scene.to_graph())
-        options = self.decided_options if self.decided_options is not None else sorted(sim.DEFAULT_OPTIONS[rules])
-        # the cuts under every other option set of the rule set may be re-cut (llm.Until.earlier)
-        others = [sorted(combo) for n in range(len(sim.OPTIONS) + 1)
-                  for combo in itertools.combinations(sorted(sim.OPTIONS), n) if sorted(combo) != options]
         return decided, until
 
     def _pool(self, name: str):
-        return demo_store.load_pool(name, self.demo_dir)
+        return P.load_pool(name, self.demo_dir)
 
     def _grammar(self, level: str, scene) -> str:
         if level == "task":
@@ -298,10 +278,6 @@ class LLMPlanner:
                                         scene_objects(scene, "places"),
                                         scene_objects(scene, "HAS_SWITCH"))
         return grammar.action_grammar(scene_objects(scene), comments=level in ("react", "goal-action"))
-
-
-def _sha256_json(value) -> str:
-    return hashlib.sha256(json.dumps(value, sort_keys=True).encode("utf-8")).hexdigest()
 
 
 class OraclePlanner:
@@ -396,7 +372,7 @@ def group_subtasks(text: str, subtasks: Sequence, task_id: str = "") -> list[tup
     """Subtasks grouped by subgoal: [(subgoal text, its subtasks)] in goal-level order. A grab
     belongs to the subgoal of the next put of the same object, everything else to its place."""
     subgoals = P.split_goal(text)
-    index = {int(P._ID.findall(subgoal)[0]): n for n, subgoal in enumerate(subgoals)}
+    index = {P.subgoal_target(subgoal): n for n, subgoal in enumerate(subgoals)}
     groups: list[list] = [[] for _ in subgoals]
     for position, sub in enumerate(subtasks):
         target = sub.place
@@ -410,7 +386,7 @@ def group_subtasks(text: str, subtasks: Sequence, task_id: str = "") -> list[tup
 
 
 def scene_objects(scene, kind: str | None = None) -> list[tuple[str, int]]:
-    """(class name, id) of the scene's nodes in graph order, the character left out, for grammar.py:
+    """(class name, id) of the scene's nodes in graph order, the character left out, for backends/grammar.py:
     all of them, those with a property (`GRABBABLE`, `HAS_SWITCH`), or `places` (rooms, containers
     and surfaces: where a task-level line can say an object is or goes)."""
     chosen = []
@@ -434,7 +410,7 @@ def build_demo_pools(tasks: Iterable) -> dict[str, list[dict]]:
     """Demo pools from (training) tasks: each method's reference calls as `{"match", "content"}`
     entries, per pool, deduplicated and sorted. The action pool takes MLDT's and MLDT-goal's
     action-level pairs (the same pairs, as in the paper)."""
-    pools: dict[str, set[tuple[str, str]]] = {name: set() for name in demo_store.POOLS}
+    pools: dict[str, set[tuple[str, str]]] = {name: set() for name in P.POOLS}
     planners = [LLMPlanner(method) for method in PAPER_MODES]
     for task in tasks:
         try:
@@ -490,8 +466,8 @@ def _demos_command(args) -> int:
     except ValueError as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
-    for name in demo_store.POOLS:
-        path = demo_store.write_pool(demo_store.pool_path(name, args.out), pools[name])
+    for name in P.POOLS:
+        path = P.write_pool(P.pool_path(name, args.out), pools[name])
         print(f"{path}: {len(pools[name])} demos, {path.stat().st_size} bytes")
     print(f"built from {len(tasks)} {args.dataset}/{args.split} tasks in {time.perf_counter() - started:.1f} s")
     return 0
@@ -504,7 +480,7 @@ def _prompts_command(args) -> int:
     except StopIteration:
         print(f"error: no task {args.task!r} in {args.dataset}/{args.split}", file=sys.stderr)
         return 2
-    except (ValueError, FileNotFoundError, demo_store.DemoPoolError) as err:
+    except (ValueError, FileNotFoundError, P.DemoPoolError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2
     for level, prompt, answer in reference_outputs(task, args.method, demos=args.demos):

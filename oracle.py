@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 from rules import DEFAULT_OPTIONS, UNITY, State
 # The oracle plans with sim's own step runner and goal counting, so that its plans and the executor agree.
-from sim import (_EDGE_KINDS, GoalKey, OracleError, Scene, _count, _line, _location, _parse_goal, _run_line,
-                 execute, parse_goal_key)
+from sim import (EDGE_KINDS, GoalKey, OracleError, Scene, execute, goal_count, parse_goal, parse_goal_key, run_line,
+                 step_line)
 
 # The oracle and subgoal_plans_compose keep VirtualHome's checks (mldt without UNITY): the oracle's plans,
 # and the datagen filter, stay what they were before the Unity relaxations.
@@ -76,7 +76,7 @@ def goal_groups(goal: Mapping[str, int]) -> list[dict[str, int]]:
 def oracle(scene: Scene, goal: Mapping[str, int]) -> list[Subtask]:
     """A shortest plan in MLDT's canonical shapes that `mldt` rules execute to success."""
     groups = goal_groups(goal)
-    for gk, count in _parse_goal(goal):
+    for gk, count in parse_goal(goal):
         if count > 0 and gk.kind not in ("on", "inside", "closed", "turnon"):
             raise OracleError(f"the oracle plans on_, inside_, closed_ and turnon_ goals, not {gk.key!r}")
         if count > 0 and not scene.has_node(gk.target):
@@ -123,13 +123,13 @@ def _plan_groups(scene: Scene, groups: list[dict[str, int]], defer_switchon: boo
 
     def emit(kind, obj, place, relation, steps):
         for line in steps:
-            fail = _run_line(st, line, 0, True, [])
+            fail = run_line(st, line, 0, True, [])
             if fail is not None:
                 raise _OrderError(f"{kind} subtask step {line!r} fails: {fail[1]}")
         subtasks.append(Subtask(kind, obj, place, relation, tuple(steps)))
 
     for pos, group in enumerate(groups):
-        keys = _parse_goal(group)
+        keys = parse_goal(group)
         for gk, count in keys:
             if gk.kind in ("on", "inside"):
                 for obj in _choose(st, gk, count):
@@ -139,11 +139,11 @@ def _plan_groups(scene: Scene, groups: list[dict[str, int]], defer_switchon: boo
         for gk, count in keys:
             target = gk.target
             if gk.kind == "closed" and "CLOSED" not in st.states(target):
-                walk = [] if st.is_close(target) else [_line("walk", scene, target)]
-                emit("close", None, target, None, walk + [_line("close", scene, target)])
+                walk = [] if st.is_close(target) else [step_line("walk", scene, target)]
+                emit("close", None, target, None, walk + [step_line("close", scene, target)])
         now = [gk.target for gk, _ in keys if gk.kind == "turnon"]
         if defer_switchon:
-            later = {_location(st, obj) for g in groups[pos + 1:] for gk, count in _parse_goal(g)
+            later = {st.location_of(obj) for g in groups[pos + 1:] for gk, count in parse_goal(g)
                      if gk.kind in ("on", "inside") for obj in _choose(st, gk, count)}
             deferred.extend(t for t in now if t in later)
             now = [t for t in now if t not in later]
@@ -155,21 +155,21 @@ def _plan_groups(scene: Scene, groups: list[dict[str, int]], defer_switchon: boo
 def _switch_on(st: State, targets: list[int], emit) -> None:
     for target in targets:
         if "ON" not in st.states(target):
-            walk = [] if st.is_close(target) else [_line("walk", st.scene, target)]
-            emit("switchon", None, target, None, walk + [_line("switchon", st.scene, target)])
+            walk = [] if st.is_close(target) else [step_line("walk", st.scene, target)]
+            emit("switchon", None, target, None, walk + [step_line("switchon", st.scene, target)])
     targets.clear()
 
 
 def _choose(st: State, gk: GoalKey, count: int) -> list[int]:
-    rel = _EDGE_KINDS[gk.kind]
-    need = count - _count(st, gk, count)[0]
+    rel = EDGE_KINDS[gk.kind]
+    need = count - goal_count(st, gk, count)[0]
     if need <= 0:
         return []
     free = [o for o in st.scene.ids_of_class(gk.cls)
             if o != gk.target and not st.has_edge(o, rel, gk.target) and not st.holding(o)]
 
     def cost(obj):
-        loc = _location(st, obj)
+        loc = st.location_of(obj)
         contained = not st.is_room(loc)
         return (contained, contained and "HAS_SWITCH" in st.props(loc), obj)
     free.sort(key=cost)
@@ -179,24 +179,24 @@ def _choose(st: State, gk: GoalKey, count: int) -> list[int]:
 
 
 def _grab_shape(st: State, obj: int) -> tuple[int, None, list[str]]:
-    scene, loc = st.scene, _location(st, obj)
+    scene, loc = st.scene, st.location_of(obj)
     if not st.is_room(loc) and "CLOSED" in st.states(loc):
-        steps = [_line("walk", scene, loc), _line("open", scene, loc), _line("grab", scene, obj),
-                 _line("close", scene, loc)]
+        steps = [step_line("walk", scene, loc), step_line("open", scene, loc), step_line("grab", scene, obj),
+                 step_line("close", scene, loc)]
     else:
-        steps = [_line("walk", scene, loc), _line("grab", scene, obj)]
+        steps = [step_line("walk", scene, loc), step_line("grab", scene, obj)]
     return loc, None, steps
 
 
 def _put_shape(st: State, obj: int, target: int, kind: str) -> list[str]:
     scene = st.scene
-    walk = _line("walk", scene, target)
+    walk = step_line("walk", scene, target)
     if kind == "on":
-        return [walk, _line("putback", scene, obj, target)]
+        return [walk, step_line("putback", scene, obj, target)]
     if "CAN_OPEN" not in st.props(target):
         raise OracleError(f"{scene.class_of(target)} ({target}) cannot be opened, so mldt rules reject putin")
-    opening = [_line("open", scene, target)] if "CLOSED" in st.states(target) else []
-    return [walk] + opening + [_line("putin", scene, obj, target), _line("close", scene, target)]
+    opening = [step_line("open", scene, target)] if "CLOSED" in st.states(target) else []
+    return [walk] + opening + [step_line("putin", scene, obj, target), step_line("close", scene, target)]
 
 
 def min_steps(graph, goal: Mapping[str, int]) -> int:

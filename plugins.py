@@ -31,7 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import llm
+from backends import llm
 import mldt
 import sim
 

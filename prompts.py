@@ -8,24 +8,36 @@ sends to the model, and turns what the model writes back into VirtualHome script
   `split_goal`: the goal-level rule (group predicates by target id, first-appearance order),
   `location_line`: the `# key object location:` clauses, `goal_prompt` / `action_prompt`: whole prompts
   from the templates in `prompts/`, `demo_content`: a demo as it is stored in a pool;
-* `after_prompt`, `truncate`, `parse_subtasks`, `parse_actions`: the code's post-processing, keeping every
-  dropped line;
-* `match_goal`, `match_task`: the masked strings demo retrieval compares;
+* `read_answer`: the code's post-processing of one answer (after the prompt, stripped, cut at its
+  marker, parsed by `parse_subtasks` or `parse_actions`), keeping every dropped line; the planners,
+  their decided check and grading all read answers through it;
+* demo retrieval: `match_goal`, `match_task` (the masked strings it compares) and the demo pools
+  (`DemoPool`, `load_pool`, `write_pool`: the kit's rapidfuzz stand-in for MLDT's sentence-embedding
+  `get_demo`);
 * the perfect answers each level would get (`embodied_answer`, `react_answer`, `task_answer`,
   `action_answer`), rendered from the oracle's subtasks, for demo pools, corpora and tests.
 
 It knows scenes only through the `sim.Scene` queries (`class_of`, `ids_of_class`, `location_of`,
-`inside_parents`, `node`) and reads only the `prompts/` folder. Quirks of the paper's code are kept
-on purpose and named in the constants below.
+`inside_parents`, `node`) and reads only the `prompts/` folder and the demo pools. Quirks of the
+paper's code are kept on purpose and named in the constants below.
 """
 from __future__ import annotations
 
 import functools
+import gzip
+import hashlib
+import io
+import json
+import os
 import re
-from typing import Iterable, Sequence
+from pathlib import Path
+from typing import Callable, Iterable, NamedTuple, Sequence
+
+import numpy as np
+from rapidfuzz import fuzz, process
 
 import oracle
-from kit import ROOT
+from kit import DATA_DIR, ROOT, write_atomic
 
 PROMPTS_DIR = ROOT / "prompts"
 
@@ -140,6 +152,14 @@ def split_goal(text: str) -> list[str]:
     return [",".join(items) for items in groups.values()]
 
 
+def subgoal_target(subgoal: str) -> int:
+    """The id a subgoal of `split_goal` groups its predicates by: its first `(id:N)`."""
+    found = _ID.search(subgoal)
+    if not found:
+        raise ValueError(f"subgoal {subgoal!r} has no (id:N)")
+    return int(found.group(1))
+
+
 def location_clauses(scene, text: str) -> list[str]:
     """The code's `get_goal_obj_message`: every `_`-token of every predicate that equals a class name
     selects all nodes of that class (graph order; a class named twice is listed twice, as in the
@@ -199,6 +219,108 @@ def match_task(subtask: str) -> str:
     return strip_ids(subtask)
 
 
+# ----------------------------------------------------------------------------- demo pools
+# A pool is a list of `{"match": str, "content": str}` entries: `content` is a demo as the paper
+# stores it (`demo_content`) and `match` its masked key (`match_goal` / `match_task`). Pools live in
+# `data/demos/<pool>.jsonl.gz` (one sorted, deduplicated JSON object a line, gzip with a zero
+# timestamp, so the same pool gives the same bytes) and are loaded only when a planner with demos
+# asks for one (the paper's constructor loaded all six and crashed on the two it did not ship).
+# `mldt.build_demo_pools` makes them from the training split.
+
+DEMO_DIR = DATA_DIR / "demos"
+POOLS = ("embodied", "react", "task", "task-action", "goal-action", "action")
+TOP_K = 3
+SCORER = "rapidfuzz.fuzz.ratio"
+TIE_BREAK = "descending (score, match, content), as the paper's sort"
+
+
+class DemoPoolError(RuntimeError):
+    """A pool file is missing or unreadable."""
+
+
+class DemoPool:
+    """One pool, indexed for fast retrieval: distinct match strings, each with its contents."""
+
+    def __init__(self, name: str, entries: Iterable[dict], sha256: str | None = None):
+        grouped: dict[str, set[str]] = {}
+        for entry in entries:
+            grouped.setdefault(entry["match"], set()).add(entry["content"])
+        self.name, self.sha256 = name, sha256
+        self.matches = sorted(grouped)
+        self.contents = [sorted(grouped[m], reverse=True) for m in self.matches]
+        self.size = sum(len(c) for c in self.contents)
+
+    def top(self, query: str, k: int = TOP_K) -> list[str]:
+        """The k contents most similar to `query`, most similar first: every distinct match string
+        scored with `rapidfuzz.fuzz.ratio` (normalized InDel similarity, 0-100, no preprocessing),
+        ranked by descending (score, match, content), the paper's `scores.sort(reverse=True)`."""
+        if k <= 0 or not self.matches:
+            return []
+        scores = process.cdist([query], self.matches, scorer=fuzz.ratio, workers=1)[0]
+        # Only matches scoring at least the k-th best can contribute (each has >= 1 content).
+        floor = np.partition(scores, -min(k, len(scores)))[-min(k, len(scores))]
+        candidates = sorted((float(scores[i]), self.matches[i], i)
+                            for i in np.flatnonzero(scores >= floor))
+        found: list[str] = []
+        for _, _, index in reversed(candidates):
+            for content in self.contents[index]:
+                found.append(content)
+                if len(found) == k:
+                    return found
+        return found
+
+
+def pool_path(name: str, directory: str | os.PathLike | None = None) -> Path:
+    if name not in POOLS:
+        raise ValueError(f"unknown demo pool {name!r}; pools are {', '.join(POOLS)}")
+    return Path(directory or DEMO_DIR) / f"{name}.jsonl.gz"
+
+
+@functools.lru_cache(maxsize=None)
+def _load(path: str) -> DemoPool:
+    file = Path(path)
+    try:
+        data = file.read_bytes()
+    except FileNotFoundError:
+        raise DemoPoolError(f"demo pool {file} is missing; build the pools with `mldt demos` "
+                            f"(or plan with demos=0)") from None
+    try:
+        lines = gzip.decompress(data).decode("utf-8").splitlines()
+        entries = [json.loads(line) for line in lines if line]
+        for entry in entries:
+            if not isinstance(entry.get("match"), str) or not isinstance(entry.get("content"), str):
+                raise ValueError("an entry lacks a string 'match' or 'content'")
+    except (OSError, EOFError, UnicodeDecodeError, ValueError) as err:
+        raise DemoPoolError(f"demo pool {file} is unreadable ({err}); rebuild it with `mldt demos`") from None
+    return DemoPool(file.name.split(".")[0], entries, hashlib.sha256(data).hexdigest())
+
+
+def load_pool(name: str, directory: str | os.PathLike | None = None) -> DemoPool:
+    """The named pool, read once per process and cached."""
+    return _load(str(pool_path(name, directory).resolve()))
+
+
+def encode_pool(entries: Iterable[dict]) -> bytes:
+    """The file bytes of a pool: entries deduplicated and sorted, one JSON object a line, gzipped
+    without timestamp or file name, so equal pools give equal bytes."""
+    unique = sorted({(e["match"], e["content"]) for e in entries})
+    text = "".join(json.dumps({"match": m, "content": c}, ensure_ascii=False, sort_keys=True) + "\n"
+                   for m, c in unique)
+    buffer = io.BytesIO()
+    with gzip.GzipFile(filename="", mode="wb", fileobj=buffer, mtime=0, compresslevel=9) as handle:
+        handle.write(text.encode("utf-8"))
+    return buffer.getvalue()
+
+
+def write_pool(path: str | os.PathLike, entries: Sequence[dict]) -> Path:
+    """Write a pool atomically (temp file in the same folder, then os.replace)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    write_atomic(path, encode_pool(entries))
+    _load.cache_clear()
+    return path
+
+
 # ----------------------------------------------------------------------------- parsing
 
 
@@ -218,15 +340,6 @@ def truncate(text: str, marker: str) -> tuple[str, bool]:
     return text, False
 
 
-def read_answer(text: str, prompt: str, marker: str, parse) -> tuple[list[str], list[str], bool]:
-    """The paper's post-processing of one answer (llm_policy.py): the text after the last copy of
-    the prompt, stripped, cut at `marker`, then `parse`d; (parsed lines, dropped lines, whether
-    anything was cut)."""
-    kept, truncated = truncate(after_prompt(text, prompt).strip(), marker)
-    parsed, dropped = parse(kept)
-    return parsed, dropped, truncated
-
-
 _SUBTASK_PUT = re.compile(r"(grab|put) (.+) (in|on) (.+)")
 _SUBTASK_SWITCH = re.compile(r"switch on (.+)")
 
@@ -234,7 +347,7 @@ _SUBTASK_SWITCH = re.compile(r"switch on (.+)")
 def parse_subtasks(text: str) -> tuple[list[str], list[str]]:
     """The task-level filter: a stripped, non-empty line not starting with `#`, whose first word is
     grab/put/switch and which contains `(grab|put) X (in|on) Y` or `switch on X`, is kept verbatim.
-    Returns (subtasks, dropped non-empty lines). Apply `truncate` first, as the planners do.
+    Returns (subtasks, dropped non-empty lines). `read_answer` cuts the answer first.
     A line longer than MAX_LINE_CHARS is dropped unmatched (the patterns are quadratic in its length)."""
     subtasks, dropped = [], []
     for line in text.split("\n"):
@@ -273,6 +386,24 @@ def parse_actions(text: str) -> tuple[list[str], list[str]]:
         elif raw.strip():
             dropped.append(raw.strip())
     return script, dropped
+
+
+class Answer(NamedTuple):
+    """One answer as read: its parsed lines, the non-empty lines the parser dropped, and the text
+    cut off from the marker on ('' when the marker is not in it)."""
+    parsed: list[str]
+    dropped: list[str]
+    cut: str
+
+
+def read_answer(text: str, marker: str, parse: Callable = parse_actions, prompt: str = "") -> Answer:
+    """The paper's post-processing of one answer (llm_policy.py): the text after the last copy of
+    `prompt` (`after_prompt`; all of it without one), stripped, cut at the first `marker`, then
+    `parse`d (`parse_actions` or `parse_subtasks`)."""
+    answer = after_prompt(text, prompt).strip()
+    kept, _ = truncate(answer, marker)
+    parsed, dropped = parse(kept)
+    return Answer(parsed, dropped, answer[len(kept):])
 
 
 # ----------------------------------------------------------------------------- perfect answers

@@ -1,9 +1,17 @@
-"""The report: tables (Markdown + CSV), SVG figures written by hand, and one self-contained report.html.
+"""The report: the metrics of task records, gathered runs, and the tables (Markdown + CSV) built from them.
 
 Everything is computed from run directories (evaluate.py records) and, for Table 1, from the tasks
 themselves; the paper's numbers come from data/paper.json and are always labelled as the paper's.
 Where the paper gives a result only as a figure (per-set SR, SR by steps, the ablations), the report
 shows ours alone and says so. Same runs in, same bytes out (timings aside, which are measurements).
+The figures and report.html are drawn by pages.py from what `figure_rows` gives it.
+
+Metrics follow the paper's `interactive_evaluation.py`: SR = successes / tasks, Exe = executable /
+tasks, where an empty plan is executable (and unsuccessful) and a plan that reaches the goal early
+stops there. Pooled numbers are over all records given (all four sets: 400 tasks, multiples of 0.25).
+Beyond the paper: goal-condition recall (micro-averaged, as the Embodied Agent Interface does), the
+error breakdown, SR by min-step bins, and mean LLM calls, tokens and seconds per task. Runs (`mldt
+eval`) and grading use these same metrics.
 
 `build_report(run_dirs, out_dir, tasks_by_dataset=None) -> Path` writes everything into `out_dir`
 (default results/report/) and returns the path of report.html.
@@ -11,7 +19,6 @@ shows ours alone and says so. Same runs in, same bytes out (timings aside, which
 from __future__ import annotations
 
 import csv
-import html
 import io
 import json
 import math
@@ -27,15 +34,11 @@ import pages
 import sim
 from evaluate import DATASETS
 from kit import DATA_DIR, DATASET_NAMES, LLM_METHODS, RESULTS_DIR, ROOT
-from metrics import MIN_STEP_BINS, bin_label, fmt, metrics, percent, sr_by_min_steps
 from pages import visible
 
 REPORT_DIR = RESULTS_DIR / "report"
 PAPER_FILE = DATA_DIR / "paper.json"
 METHOD_ORDER = ("oracle",) + LLM_METHODS       # rows: the upper bound first, then the paper's methods
-ABLATIONS = ("mldt", "mldt-goal", "mldt-task")
-PALETTE = ("#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#76b7b2", "#edc948", "#b07aa1",
-           "#ff9da7", "#9c755f", "#bab0ac")
 NO_MODEL = "no model"
 HEAD = ["method", "model", "configuration"]
 ONLY_A_FIGURE = ("The paper gives these results only as a figure, without numbers; "
@@ -44,6 +47,91 @@ ONLY_A_FIGURE = ("The paper gives these results only as a figure, without number
 
 def load_paper(path: str | os.PathLike = PAPER_FILE) -> dict:
     return json.loads(Path(path).read_text(encoding="utf-8"))
+
+
+# ----------------------------------------------------------------------------- the metrics of records
+
+# Figure 7 bins over min-steps (lower bound inclusive). The paper bins action steps too; these edges
+# cover our four sets: the three LID-like sets mostly below 40, LongTasks above 60 by construction.
+MIN_STEP_BINS = (0, 10, 20, 30, 40, 60, 80, 100)
+
+
+def percent(part: int, whole: int) -> float:
+    return 100.0 * part / whole if whole else float("nan")
+
+
+def metrics(records: Sequence[dict]) -> dict:
+    """SR and Exe (percent, the paper's definitions), goal-condition recall (micro and per-task mean),
+    the error breakdown (tasks per error type), runaway tasks (a completion that ran to its token cap,
+    finish_reason "length"), loop-stopped tasks (a completion the runaway stop ended, "loop"), executable tasks whose plan is empty, and means of calls, tokens and
+    seconds per task."""
+    n = len(records)
+    met = sum(min(m, r) for rec in records for m, r in rec["goal_status"].values())
+    required = sum(r for rec in records for _, r in rec["goal_status"].values())
+    errors: dict[str, int] = {}
+    for rec in records:
+        if not rec["executable"]:
+            errors[rec["error_type"] or "unknown"] = errors.get(rec["error_type"] or "unknown", 0) + 1
+    mean = (lambda key: sum(float(rec.get(key) or 0) for rec in records) / n) if n else (lambda key: float("nan"))
+    return {"n": n, "success": sum(bool(r["success"]) for r in records),
+            "executable": sum(bool(r["executable"]) for r in records),
+            "sr": percent(sum(bool(r["success"]) for r in records), n),
+            "exe": percent(sum(bool(r["executable"]) for r in records), n),
+            "gcr": percent(met, required) if required else float("nan"),
+            "gcr_mean": 100.0 * mean("gcr") if n else float("nan"),
+            "errors": dict(sorted(errors.items())),
+            "runaway": sum(any(o.get("finish_reason") == "length" for o in r.get("outputs", [])) for r in records),
+            "loops": sum(any(o.get("finish_reason") == "loop" for o in r.get("outputs", [])) for r in records),
+            "name_mismatches": sum(bool(r.get("name_mismatches")) for r in records),
+            "empty_plans": sum(bool(r["executable"]) and r.get("plan") == [] for r in records),
+            "calls": mean("calls"), "tokens_in": mean("tokens_in"), "tokens_out": mean("tokens_out"),
+            "seconds": mean("seconds"), "llm_seconds": mean("llm_seconds"),
+            "kit_seconds": mean("kit_seconds")}
+
+
+def bin_label(low: int, high: int | None) -> str:
+    return f"{low}+" if high is None else f"{low}-{high - 1}"
+
+
+def bin_labels(edges: Sequence[int] = MIN_STEP_BINS) -> list[str]:
+    """Every min-step bin's label, in order."""
+    return [bin_label(low, edges[i + 1] if i + 1 < len(edges) else None) for i, low in enumerate(edges)]
+
+
+def min_step_bins(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[tuple[str, int, list[dict]]]:
+    """(label, lower bound, records) per min-step bin (`edges` are inclusive lower bounds), empty
+    bins left out: the one binning of evaluation (Figure 7) and grading."""
+    bins = []
+    for i, low in enumerate(edges):
+        high = edges[i + 1] if i + 1 < len(edges) else None
+        inside = [r for r in records if r["min_steps"] >= low and (high is None or r["min_steps"] < high)]
+        if inside:
+            bins.append((bin_label(low, high), low, inside))
+    return bins
+
+
+def sr_by_min_steps(records: Sequence[dict], edges: Sequence[int] = MIN_STEP_BINS) -> list[dict]:
+    """SR per min-step bin; empty bins are left out."""
+    return [{"bin": label, "low": low, "n": len(inside),
+             "sr": percent(sum(bool(r["success"]) for r in inside), len(inside))}
+            for label, low, inside in min_step_bins(records, edges)]
+
+
+def fmt(value: float, digits: int = 2) -> str:
+    return "-" if value is None or (isinstance(value, float) and math.isnan(value)) else f"{value:.{digits}f}"
+
+
+# Error types that are not the plan's but the planner's (plugins.py): the summary names them.
+PLANNER_FAULTS = {"planner_error": "planner error", "timeout": "timeout"}
+
+
+def summary_line(label: str, records: Sequence[dict]) -> str:
+    m = metrics(records)
+    faults = [f"{m['errors'][t]} {name}{'s' if m['errors'][t] > 1 else ''}"
+              for t, name in PLANNER_FAULTS.items() if m["errors"].get(t)]
+    return (f"{label}: SR {fmt(m['sr'])} %, Exe {fmt(m['exe'])} %, GCR {fmt(m['gcr'])} % "
+            f"over {m['n']} tasks; {fmt(m['calls'])} calls, {fmt(m['seconds'], 2)} s per task"
+            + (f"; {', '.join(faults)} (see each record's message)" if faults else ""))
 
 
 # ----------------------------------------------------------------------------- gathering runs
@@ -189,6 +277,31 @@ def pooled(cells: dict, key, datasets: Sequence[str] = DATASETS) -> list[dict]:
     return [r for d in datasets if d in cells[key] for r in cells[key][d]["records"]]
 
 
+def row_names(key) -> dict:
+    """A row's key and how its model is named and ranked (pages.py's figure rows start with these)."""
+    model = model_of(key)
+    return {"key": key, "model": None if model == NO_MODEL else model, "model_label": model_label(model),
+            "model_rank": ordered_model(model)}
+
+
+def dataset_sr(cells: dict, key) -> list:
+    return [metrics(cells[key][d]["records"])["sr"] if d in cells[key] and cells[key][d]["records"] else None
+            for d in DATASETS]
+
+
+def figure_rows(cells: dict) -> list[dict]:
+    """Every row as the figures draw it (pages.py), in table order: its names (row_names), tasks, pooled
+    SR, SR per test set and per min-step bin, and whether it is of the paper's Table-3 setting."""
+    table3 = set(table3_keys(cells))
+    rows = []
+    for key in ordered_keys(cells):
+        records = pooled(cells, key)
+        rows.append(row_names(key) | {"tasks": len(records), "sr": metrics(records)["sr"],
+                                      "by_set": dataset_sr(cells, key), "demos_only": key in table3,
+                                      "by_bin": {b["bin"]: b for b in sr_by_min_steps(records)}})
+    return rows
+
+
 # ----------------------------------------------------------------------------- Table 1 (datasets)
 
 def dataset_stats(tasks: Sequence) -> dict:
@@ -305,8 +418,7 @@ def cost_table(cells: dict) -> tuple[list[str], list[list[str]]]:
 
 
 def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
-    bins = [b["bin"] for b in sr_by_min_steps([{"min_steps": lo, "success": False}
-                                              for lo in MIN_STEP_BINS])]
+    bins = bin_labels()
     header = HEAD + [f"SR % steps {b}" for b in bins]
     rows = []
     for key in ordered_keys(cells):
@@ -314,6 +426,39 @@ def steps_table(cells: dict) -> tuple[list[str], list[list[str]]]:
         rows.append(row_head(key) + [f"{fmt(found[b]['sr'])} (n={found[b]['n']})" if b in found else "-"
                                         for b in bins])
     return header, rows
+
+
+# ----------------------------------------------------------------------------- the README's table
+
+README_TABLE = "readme_table.md"
+README_HEAD = ["model", "method", "configuration", "tasks", "SR %", "Exe %"]
+
+
+def readme_config(config: str) -> str:
+    """A configuration (config_label) in words: tuning and demos first, then anything else it names."""
+    parts = config.split(", ")
+    if parts[0] == NO_MODEL:
+        return "no model (the upper bound)"
+    tuned = any(p.startswith("+") for p in parts[1:])
+    demos = next((p[2:] for p in parts[1:] if p.startswith("N=")), "0")
+    said = "no demos" if demos == "0" else f"N={demos} demos"
+    rest = [p for p in parts[1:] if not p.startswith(("+", "N="))]
+    return ", ".join((["its LoRA adapter", said] if tuned else [said, "no tuning"]) + rest)
+
+
+def readme_table(cells: dict) -> tuple[list[str], list[list[str]]]:
+    """SR and Exe pooled, one row per row of the report: by model (the smaller first), the rows with demos
+    before the fine-tuned ones, then by method; the README's results table."""
+    rank = {m: i for i, m in enumerate(METHOD_ORDER)}
+    tuned = lambda k: any(p.startswith("+") for p in k[1].split(", ")[1:])      # noqa: E731
+    keys = sorted(cells, key=lambda k: (model_of(k) != NO_MODEL, ordered_model(model_of(k)), tuned(k),
+                                        rank.get(k[0], len(rank)), k[0], k[1]))
+    rows = []
+    for key in keys:
+        m = metrics(pooled(cells, key))
+        rows.append([model_label(model_of(key)), pages.method_label(key[0]), readme_config(key[1]), str(m["n"]),
+                     fmt(m["sr"]), fmt(m["exe"])])
+    return README_HEAD, rows
 
 
 # ----------------------------------------------------------------------------- table output
@@ -333,362 +478,6 @@ def csv_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
     writer.writerow(header)
     writer.writerows(rows)
     return buffer.getvalue()
-
-
-def html_table(header: Sequence[str], rows: Sequence[Sequence[str]]) -> str:
-    head = "".join(f"<th>{html.escape(str(h))}</th>" for h in header)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(str(c))}</td>" for c in row) + "</tr>" for row in rows)
-    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
-
-
-# ----------------------------------------------------------------------------- SVG figures
-
-# each method's name and colour in the figures; other planners show their own name, in PALETTE's rest
-METHOD_STYLES = {"oracle": ("Oracle", "#555555"), "embodied": ("Embodied", "#4e79a7"),
-                 "react": ("ReAct", "#f28e2b"), "mldt": ("MLDT", "#59a14f"),
-                 "mldt-goal": ("MLDT-goal", "#b07aa1"), "mldt-task": ("MLDT-task", "#e15759")}
-# a method's rows in the order of ordered_keys (fine-tuned before N=3): fill tint, line dash, marker
-SHADES = ((0.0, "", "dot"), (0.55, "6 3", "ring"), (0.3, "2 2", "square"), (0.75, "9 3 2 3", "ring"))
-CHAR_W = 0.62          # a sans-serif character's width in font sizes, rounded up: room for every label
-KEY_W = 22             # a legend key's swatch and gap
-
-
-def text_width(text: str, size: float = 11) -> float:
-    return len(text) * size * CHAR_W
-
-
-def variant(config: str) -> tuple[str, list[str]]:
-    """A configuration (config_label) as a figure shows it, '-ft' for a fine-tuned adapter and ' N=3'
-    for retrieved demos (N=0 with an adapter goes without saying), then grammar and rules; and the
-    parts it leaves out (model, adapter, checksum), which the tables show."""
-    parts = config.split(", ")
-    shown, hidden, tuned = [], [parts[0]], False
-    for part in parts[1:]:
-        if part.startswith("+") or part.startswith("adapter "):
-            hidden.append(part)
-            tuned = tuned or part.startswith("+")
-        elif not (tuned and part == "N=0"):
-            shown.append(part)
-    return ("-ft" if tuned else "") + "".join(" " + p for p in shown), hidden
-
-
-def short_labels(keys) -> dict:
-    """{key: its variant}; where the rows are of several models, each model's rows add in brackets
-    its family and size ("MLDT N=3 (Gemma 3 270M)"), and where rows of one method and model would
-    read alike (two adapters), each adds the left-out parts that not all of them share."""
-    seen = {k: variant(k[1]) for k in keys}
-    several = len({model_of(k) for k in keys} - {NO_MODEL}) > 1
-    labels = {}
-    for key in keys:
-        twins = [seen[k][1] for k in keys
-                 if k[0] == key[0] and seen[k][0] == seen[key][0] and model_of(k) == model_of(key)]
-        extra = [p for p in seen[key][1][1:] if not all(p in t for t in twins)]
-        if several and model_of(key) != NO_MODEL:
-            extra.insert(0, model_label(model_of(key)))
-        labels[key] = seen[key][0] + (f" ({', '.join(extra)})" if extra else "")
-    return labels
-
-
-def method_label(method: str) -> str:
-    return METHOD_STYLES[method][0] if method in METHOD_STYLES else method
-
-
-def series_name(key, labels: dict) -> str:
-    return method_label(key[0]) + labels[key]
-
-
-def method_colors(cells: dict) -> dict:
-    """One colour per method, the same in every figure; other planners take the palette's rest."""
-    colors = {m: color for m, (_, color) in METHOD_STYLES.items()}
-    rest = [c for c in PALETTE if c not in colors.values()]
-    others = sorted({k[0] for k in cells} - set(colors))
-    return colors | {m: rest[i % len(rest)] for i, m in enumerate(others)}
-
-
-def shades(cells: dict) -> dict:
-    """{key: SHADES entry}: a method's first row (fine-tuned, where it has one) full colour, the next
-    lighter and dashed, and so on."""
-    keys = ordered_keys(cells)
-    return {k: SHADES[[j for j in keys if j[0] == k[0]].index(k) % len(SHADES)] for k in keys}
-
-
-def tint(color: str, amount: float) -> str:
-    """`color` mixed with white: 0 keeps it, 1 is white."""
-    rgb = [int(color[i:i + 2], 16) for i in (1, 3, 5)]
-    return "#" + "".join(f"{round(c + (255 - c) * amount):02x}" for c in rgb)
-
-
-def kit_series(cells: dict, keys, values) -> list[dict]:
-    """Figure series for rows `keys`: short name, method colour, shade; values(key) per group. The
-    oracle is a reference line, not a row to compare; a row on fewer tasks than the others says so."""
-    labels, colors, shade = short_labels(ordered_keys(cells)), method_colors(cells), shades(cells)
-    tasks = {k: len(pooled(cells, k)) for k in keys}
-    most = max(tasks.values(), default=0)
-    return [{"name": series_name(k, labels) + (f" ({tasks[k]} tasks)" if tasks[k] < most else ""),
-             "values": values(k), "color": colors[k[0]], "tint": shade[k][0], "dash": shade[k][1],
-             "marker": shade[k][2], "reference": k[0] == "oracle"} for k in keys]
-
-
-def kit_note(cells: dict) -> str:
-    models = sorted({model_of(k) for k in cells} - {NO_MODEL}, key=ordered_model)
-    named = [f"{model_label(m)} ({m})" if model_label(m) != m else m for m in models]
-    return (f"kit rows: {', '.join(named) or NO_MODEL}; -ft: with the method's fine-tuned adapter; "
-            "N=k: with k retrieved demos. Full configurations in the tables.")
-
-
-def fig_width(inner: float, title: str, note: str) -> int:
-    """Room for the plot and legend, the title and the note: no label is cut off."""
-    return int(max(inner, text_width(title, 14) + 20, text_width(note, 10) + 30))
-
-
-def svg_open(title: str, width: int, height: int) -> list[str]:
-    esc = html.escape
-    return [f'<svg xmlns="http://www.w3.org/2000/svg" width="{width}" height="{height}" '
-            f'viewBox="0 0 {width} {height}" font-family="sans-serif" font-size="11" role="img" '
-            f'aria-label="{esc(title)}">', f'<rect width="{width}" height="{height}" fill="#ffffff"/>',
-            f'<text x="{width / 2:.0f}" y="20" text-anchor="middle" font-size="14" '
-            f'font-weight="bold">{esc(title)}</text>']
-
-
-def y_axis(left: float, top: float, plot_w: float, plot_h: float, y_label: str, y_max: float) -> list[str]:
-    y = lambda v: top + plot_h - plot_h * v / y_max
-    out = []
-    for tick in range(0, int(y_max) + 1, 20):
-        out.append(f'<line x1="{left}" y1="{y(tick):.1f}" x2="{left + plot_w:.1f}" y2="{y(tick):.1f}" '
-                   f'stroke="#dddddd"/>')
-        out.append(f'<text x="{left - 6}" y="{y(tick) + 4:.1f}" text-anchor="end">{tick}</text>')
-    out.append(f'<line x1="{left}" y1="{top}" x2="{left}" y2="{top + plot_h}" stroke="#000000"/>')
-    out.append(f'<line x1="{left}" y1="{top + plot_h}" x2="{left + plot_w:.1f}" y2="{top + plot_h}" '
-               f'stroke="#000000"/>')
-    out.append(f'<text x="16" y="{top + plot_h / 2:.0f}" text-anchor="middle" '
-               f'transform="rotate(-90 16 {top + plot_h / 2:.0f})">{html.escape(y_label)}</text>')
-    return out
-
-
-def swatch(s: dict, x: float, y: float, fig_id: str, line: bool) -> str:
-    """A legend key: a line (with its marker) for line charts and reference lines, else a box."""
-    color = s["color"]
-    if line or s.get("reference"):
-        dash = "4 3" if s.get("reference") else s["dash"]
-        mark = "" if s.get("reference") else marker(s, x + 8, y + 6)
-        return (f'<line x1="{x}" y1="{y + 6}" x2="{x + 16}" y2="{y + 6}" stroke="{color}" stroke-width="2"'
-                + (f' stroke-dasharray="{dash}"' if dash else "") + f'/>{mark}')
-    return f'<rect x="{x}" y="{y}" width="14" height="12" fill="{fill(s, fig_id)}" stroke="{color}"/>'
-
-
-def fill(s: dict, fig_id: str, color: str | None = None) -> str:
-    """A bar's fill: the paper's hatched, the kit's in its row's shade."""
-    color = color or s["color"]
-    return f"url(#{fig_id}-h{color[1:]})" if s.get("hatch") else tint(color, s.get("tint", 0.0))
-
-
-def marker(s: dict, x: float, y: float) -> str:
-    color, kind = s["color"], s.get("marker", "dot")
-    if kind == "square":
-        return f'<rect x="{x - 3:.1f}" y="{y - 3:.1f}" width="6" height="6" fill="{color}"/>'
-    inside = color if kind == "dot" else "#ffffff"
-    return f'<circle cx="{x:.1f}" cy="{y:.1f}" r="3.2" fill="{inside}" stroke="{color}" stroke-width="1.5"/>'
-
-
-def legend(series: Sequence[dict], x: float, top: float, fig_id: str, line: bool = False) -> list[str]:
-    esc = html.escape
-    return [f'<g class="key"><title>{esc(s["name"])}</title>{swatch(s, x, top + 18 * i, fig_id, line)}'
-            f'<text class="legend" x="{x + KEY_W}" y="{top + 18 * i + 10}">{esc(s["name"])}</text></g>'
-            for i, s in enumerate(series)]
-
-
-def legend_width(series: Sequence[dict]) -> float:
-    return KEY_W + max((text_width(s["name"]) for s in series), default=0) + 10
-
-
-def hatches(fig_id: str, series: Sequence[dict], n_groups: int) -> list[str]:
-    colors = sorted({c for s in series if s.get("hatch") for c in group_colors(s, n_groups)})
-    return ["<defs>"] + [f'<pattern id="{fig_id}-h{c[1:]}" patternUnits="userSpaceOnUse" width="6" '
-                         f'height="6" patternTransform="rotate(45)"><rect width="6" height="6" '
-                         f'fill="#ffffff"/><rect width="3" height="6" fill="{c}"/></pattern>'
-                         for c in colors] + ["</defs>"]
-
-
-def note_lines(note: str, x: float, y: float) -> list[str]:
-    return [f'<text class="note" x="{x}" y="{y}" font-size="10" fill="#444444">{html.escape(note)}</text>'] \
-        if note else []
-
-
-def group_colors(s: dict, n_groups: int) -> list[str]:
-    return s.get("colors") or [s["color"]] * n_groups
-
-
-def finite(value) -> bool:
-    return value is not None and not (isinstance(value, float) and math.isnan(value))
-
-
-def bar_chart(fig_id: str, title: str, groups: Sequence[str], series: Sequence[dict],
-              y_label: str = "SR (%)", x_label: str = "", y_max: float = 100.0, note: str = "",
-              bar_labels: bool = False) -> str:
-    """A grouped bar chart as standalone SVG. Each series: {"name", "values" (None = no bar), "color",
-    and optionally "tint", "hatch" (the paper's numbers), "colors" (one per group, instead of color),
-    "reference" (a dashed line across each group instead of a bar)}. With bar_labels each bar is
-    named under the axis and there is no legend."""
-    esc = html.escape
-    bars = [s for s in series if not s.get("reference")]
-    n_bars = max(len(bars), 1)
-    bar_w = max(6.0, min(22.0, 440.0 / max(len(groups) * n_bars, 1)))
-    group_w = max(bar_w * n_bars + 18, 7.0 * max((len(g) for g in groups), default=0) + 12)
-    label_h = max((text_width(s["name"], 10) for s in bars), default=0) * 0.72 + 8 if bar_labels else 0
-    left, top, plot_h = 62, 40, 260
-    plot_w = max(group_w * len(groups), 300)
-    legend_w = 0 if bar_labels else legend_width(series)
-    width = fig_width(left + plot_w + 20 + legend_w, title, note)
-    base = top + plot_h + label_h
-    height = int(top + max(plot_h + label_h, 18 * len(series) + 10) + (74 if note else 60))
-    out = svg_open(title, width, height) + hatches(fig_id, series, len(groups))
-    out += y_axis(left, top, plot_w, plot_h, y_label, y_max)
-    y = lambda v: top + plot_h - max(plot_h * min(v, y_max) / y_max, 1.5)    # a 0 shows as a sliver
-    for g, group in enumerate(groups):
-        x0 = left + g * group_w + 9
-        for i, s in enumerate(bars):
-            value, x, color = s["values"][g], x0 + i * bar_w, group_colors(s, len(groups))[g]
-            if bar_labels:
-                cx, cy = x + bar_w / 2 + 3, top + plot_h + 8
-                out.append(f'<text class="bar-label" x="{cx:.1f}" y="{cy}" font-size="10" text-anchor="end" '
-                           f'transform="rotate(-45 {cx:.1f} {cy})">{esc(s["name"])}</text>')
-            if not finite(value):
-                continue
-            out.append(f'<rect x="{x:.1f}" y="{y(value):.1f}" width="{bar_w - 1:.1f}" '
-                       f'height="{top + plot_h - y(value):.1f}" fill="{fill(s, fig_id, color)}" '
-                       f'stroke="{color}"><title>{esc(s["name"])}, {esc(group)}: {value:.2f}</title></rect>')
-            if bar_w >= 14:
-                out.append(f'<text x="{x + bar_w / 2:.1f}" y="{y(value) - 3:.1f}" text-anchor="middle" '
-                           f'font-size="8">{value:.0f}</text>')
-        for s in series:
-            if s.get("reference") and finite(s["values"][g]):
-                v = y(s["values"][g])
-                out.append(f'<line class="reference" x1="{x0 - 4:.1f}" y1="{v:.1f}" '
-                           f'x2="{x0 + bar_w * n_bars + 3:.1f}" y2="{v:.1f}" stroke="{s["color"]}" '
-                           f'stroke-width="2" stroke-dasharray="4 3"><title>{esc(s["name"])}, {esc(group)}: '
-                           f'{s["values"][g]:.2f}</title></line>')
-        out.append(f'<text x="{x0 + bar_w * n_bars / 2:.1f}" y="{base + 16:.0f}" '
-                   f'text-anchor="middle">{esc(group)}</text>')
-    if x_label:
-        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{base + 36:.0f}" text-anchor="middle">'
-                   f'{esc(x_label)}</text>')
-    out += note_lines(note, 16, height - 12)
-    if not bar_labels:
-        out += legend(series, left + plot_w + 20, top, fig_id)
-    if not series:
-        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{top + plot_h / 2:.0f}" text-anchor="middle">'
-                   f'no runs yet</text>')
-    out.append("</svg>")
-    return "\n".join(out) + "\n"
-
-
-def line_chart(fig_id: str, title: str, groups: Sequence[str], counts: Sequence[str], series: Sequence[dict],
-               y_label: str = "SR (%)", x_label: str = "", y_max: float = 100.0, note: str = "") -> str:
-    """SR lines over ordered groups (min-step bins) as standalone SVG, each group's task count under its
-    name. Series as for bar_chart, plus "dash" and "marker"; a reference series is a dashed line alone."""
-    esc = html.escape
-    left, top, plot_h = 62, 40, 260
-    step = max(64.0, 7.0 * max((len(g) for g in groups), default=0) + 12)
-    plot_w = max(step * len(groups), 300)
-    step = plot_w / max(len(groups), 1)
-    width = fig_width(left + plot_w + 20 + legend_width(series), title, note)
-    height = int(top + max(plot_h, 18 * len(series) + 10) + (88 if note else 74))
-    out = svg_open(title, width, height) + y_axis(left, top, plot_w, plot_h, y_label, y_max)
-    x = lambda g: left + step * (g + 0.5)
-    y = lambda v: top + plot_h - plot_h * min(v, y_max) / y_max
-    for g, (group, count) in enumerate(zip(groups, counts)):
-        out.append(f'<line x1="{x(g):.1f}" y1="{top + plot_h}" x2="{x(g):.1f}" y2="{top + plot_h + 4}" '
-                   f'stroke="#000000"/>')
-        out.append(f'<text x="{x(g):.1f}" y="{top + plot_h + 16}" text-anchor="middle">{esc(group)}</text>')
-        out.append(f'<text class="count" x="{x(g):.1f}" y="{top + plot_h + 30}" text-anchor="middle" '
-                   f'font-size="10" fill="#444444">{esc(count)}</text>')
-    for s in sorted(series, key=lambda s: not s.get("reference")):
-        points = [(g, v) for g, v in enumerate(s["values"]) if finite(v)]
-        dash = "4 3" if s.get("reference") else s["dash"]
-        runs, run = [], []
-        for g, v in points:             # a bin the row has no task in breaks its line
-            if run and g != run[-1][0] + 1:
-                runs.append(run)
-                run = []
-            run.append((g, v))
-        runs += [run] if run else []
-        for run in runs:
-            out.append(f'<polyline class="{"reference" if s.get("reference") else "series"}" fill="none" '
-                       f'stroke="{s["color"]}" stroke-width="{1.5 if s.get("reference") else 2}"'
-                       + (f' stroke-dasharray="{dash}"' if dash else "")
-                       + f' points="{" ".join(f"{x(g):.1f},{y(v):.1f}" for g, v in run)}"/>')
-        if not s.get("reference"):
-            for g, v in points:
-                out.append(f'<g>{marker(s, x(g), y(v))}<title>{esc(s["name"])}, {esc(groups[g])}: '
-                           f'{v:.2f}</title></g>')
-    if x_label:
-        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{top + plot_h + 52}" text-anchor="middle">'
-                   f'{esc(x_label)}</text>')
-    out += note_lines(note, 16, height - 12)
-    out += legend(series, left + plot_w + 20, top, fig_id, line=True)
-    if not series:
-        out.append(f'<text x="{left + plot_w / 2:.0f}" y="{top + plot_h / 2:.0f}" text-anchor="middle">'
-                   f'no runs yet</text>')
-    out.append("</svg>")
-    return "\n".join(out) + "\n"
-
-
-def dataset_sr(cells: dict, key) -> list:
-    return [metrics(cells[key][d]["records"])["sr"] if d in cells[key] and cells[key][d]["records"] else None
-            for d in DATASETS]
-
-
-def figure6(cells: dict) -> str:
-    series = kit_series(cells, ordered_keys(cells), lambda k: dataset_sr(cells, k))
-    return bar_chart("fig6", "Figure 6: SR per dataset and method (kit)", [DATASET_NAMES[d] for d in DATASETS],
-                     series, x_label="test set", note=kit_note(cells))
-
-
-def figure7(cells: dict) -> str:
-    """SR lines over the min-step bins, the oracle as a reference line; under each bin the tasks in it
-    (the most any row has there: a row that covers fewer tasks says so in the legend)."""
-    edges = MIN_STEP_BINS
-    labels = [bin_label(lo, edges[i + 1] if i + 1 < len(edges) else None) for i, lo in enumerate(edges)]
-    found = {k: {b["bin"]: b for b in sr_by_min_steps(pooled(cells, k))} for k in cells}
-    used = sorted({b for k in cells for b in found[k]}, key=labels.index)
-    counts = [f"n={max(found[k][b]['n'] for k in cells if b in found[k])}" for b in used]
-    series = kit_series(cells, ordered_keys(cells), lambda k: [found[k][b]["sr"] if b in found[k] else None
-                                                               for b in used])
-    return line_chart("fig7", "Figure 7: SR against min-steps (all four sets, kit)", used, counts, series,
-                      x_label="min-steps of the task (bins; n = tasks in the bin)", note=kit_note(cells))
-
-
-def figure8(cells: dict) -> str:
-    keys = [k for k in ordered_keys(cells) if k[0] in ABLATIONS]
-    series = kit_series(cells, keys, lambda k: dataset_sr(cells, k))
-    return bar_chart("fig8", "Figure 8: MLDT against its ablations (kit)",
-                     [DATASET_NAMES[d] for d in DATASETS], series, x_label="test set", note=kit_note(cells))
-
-
-def figure_pooled(cells: dict, paper: dict, table: str) -> str:
-    """Pooled SR per method, coloured by method: the kit's rows of that table (kit-ft full, kit N=3
-    lighter) beside the paper's Table 2 or Table 3 columns (hatched), each bar named under the axis."""
-    methods = [m for m in METHOD_ORDER if m in paper[table]["rows"]]      # the methods the paper's table has
-    keys = [k for k in (ordered_keys(cells) if table == "table2" else table3_keys(cells)) if k[0] in methods]
-    labels, colors, shade = short_labels(ordered_keys(cells)), method_colors(cells), shades(cells)
-    names = list(dict.fromkeys(labels[k] for k in keys))
-    series = []
-    for name in names:
-        row = {m: next((k for k in keys if k[0] == m and labels[k] == name), None) for m in methods}
-        series.append({"name": "kit" + name, "colors": [colors[m] for m in methods],
-                       "values": [metrics(pooled(cells, row[m]))["sr"] if row[m] else None for m in methods],
-                       "tint": max((shade[k][0] for k in row.values() if k), default=0.0)})
-    columns = paper[table]["models" if table == "table2" else "columns"]
-    for j, column in enumerate(columns):
-        if "LongTasks" in column:
-            continue
-        series.append({"name": f"paper: {column.replace(', all sets', '')}", "hatch": True,
-                       "colors": [colors[m] for m in methods],
-                       "values": [paper[table]["rows"][m][j][0] for m in methods]})
-    title = ("SR pooled over the four sets: kit beside the paper's Table 2 (fine-tuned models)"
-             if table == "table2" else "SR pooled over the four sets: kit beside the paper's Table 3 (N=3 demos)")
-    return bar_chart(f"fig-{table}", title, [method_label(m) for m in methods], series, x_label="method",
-                     note=kit_note(cells), bar_labels=True)
 
 
 # ----------------------------------------------------------------------------- the whole report
@@ -720,7 +509,8 @@ def run_summaries(cells: dict) -> tuple[list[str], list[list[str]]]:
 def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLike = REPORT_DIR,
                  tasks_by_dataset: dict | None = None, paper: dict | None = None,
                  spot_check: dict | None = None, load: Callable[[str], Sequence] | None = None) -> Path:
-    """Write every table (md + csv), figure (svg) and report.html into `out_dir` (`load`: see gather)."""
+    """Write every table (md + csv), figure (svg), the README's table (readme_table.md) and report.html
+    into `out_dir` (`load`: see gather)."""
     out_dir = Path(out_dir)
     paper = paper or load_paper()
     cells = gather(run_dirs, load)                 # first, so that a damaged run leaves no half-written report
@@ -756,15 +546,16 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
         ("steps", "SR (%) by min-steps bin, pooled (the numbers of Figure 7)", steps_table(cells),
          ONLY_A_FIGURE),
     ]
+    drawn = figure_rows(cells)
     figures = [
-        ("fig_table2", figure_pooled(cells, paper, "table2"),
+        ("fig_table2", pages.figure_pooled(drawn, paper, "table2"),
          "Hatched bars are the paper's numbers (Table 2, fine-tuned models); solid bars are the kit's runs."),
-        ("fig_table3", figure_pooled(cells, paper, "table3"),
+        ("fig_table3", pages.figure_pooled(drawn, paper, "table3"),
          "Hatched bars are the paper's numbers (Table 3, GPT-3.5 and GPT-4 with N=3 demos)."),
-        ("fig6", figure6(cells), ONLY_A_FIGURE + " (The paper's Fig. 6.)"),
-        ("fig7", figure7(cells), ONLY_A_FIGURE + " (The paper's Fig. 7 bins action steps; our bins are "
-         f"min-steps with lower bounds {', '.join(map(str, MIN_STEP_BINS))}; empty bins are left out.)"),
-        ("fig8", figure8(cells), ONLY_A_FIGURE + " (The paper's Fig. 8.)"),
+        ("fig6", pages.figure6(drawn), ONLY_A_FIGURE + " (The paper's Fig. 6.)"),
+        ("fig7", pages.figure7(drawn, bin_labels()), ONLY_A_FIGURE + " (The paper's Fig. 7 bins action steps; "
+         f"our bins are min-steps with lower bounds {', '.join(map(str, MIN_STEP_BINS))}; empty bins are left out.)"),
+        ("fig8", pages.figure8(drawn), ONLY_A_FIGURE + " (The paper's Fig. 8.)"),
     ]
     for name, _, (header, rows), _ in tables:
         evaluate.write_atomic(out_dir / f"{name}.md", markdown_table(header, rows))
@@ -774,11 +565,13 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
     runs_header, runs_rows = run_summaries(cells)
     evaluate.write_atomic(out_dir / "runs.md", markdown_table(runs_header, runs_rows))
     evaluate.write_atomic(out_dir / "runs.csv", csv_table(runs_header, runs_rows))
+    evaluate.write_atomic(out_dir / README_TABLE, markdown_table(*readme_table(cells)))
     summary = {f"{k[0]} | {k[1]}": {"pooled": metrics(pooled(cells, k)),
                                     **{d: metrics(cells[k][d]["records"]) for d in DATASETS if d in cells[k]}}
                for k in ordered_keys(cells)}
     evaluate.write_json_atomic(out_dir / "metrics.json", _finite(summary))
-    page = render_html(tables, figures, (runs_header, runs_rows), paper, spot_check)
+    page = pages.report_page(tables, figures, (runs_header, runs_rows), paper,
+                             spot_check_line(spot_check) if spot_check else None)
     path = out_dir / "report.html"
     evaluate.write_atomic(path, page)
     return path
@@ -791,24 +584,6 @@ def _finite(value):
     if isinstance(value, float) and math.isnan(value):
         return None
     return value
-
-
-def render_html(tables, figures, runs, paper: dict, spot_check: dict | None) -> str:
-    esc = html.escape
-    parts = ['<p class="note">Every number of the kit is computed from the run records listed at the end. '
-             f"The paper's numbers are labelled as the paper's; source: {esc(paper['source'])}</p>"]
-    if spot_check:
-        parts.append(f"<h2>Live spot check</h2><p>{esc(spot_check_line(spot_check))}</p>")
-    figure_by_name = {name: (svg, caption) for name, svg, caption in figures}
-    placement = {"table2": ["fig_table2"], "table3": ["fig_table3"], "per_dataset": ["fig6", "fig8"],
-                 "steps": ["fig7"]}
-    for name, title, (header, rows), note in tables:
-        parts += [f'<h2 id="{name}">{esc(title)}</h2>', html_table(header, rows), f'<p class="note">{esc(note)}</p>']
-        for fig in placement.get(name, []):
-            svg, caption = figure_by_name[fig]
-            parts.append(f'<figure id="{fig}">{svg}<figcaption>{esc(caption)}</figcaption></figure>')
-    parts += ['<h2 id="runs">Runs (manifest summaries)</h2>', html_table(*runs)]
-    return pages.html_page("MLDT kit report", "\n".join(parts))
 
 
 def spot_check_line(check: dict) -> str:

@@ -55,8 +55,8 @@ ARITY.update(putback=2, putin=2, pour=2, standup=0, sleep=0, wakeup=0)
 UNSUPPORTED = frozenset(("lookat_short", "lookat_long"))
 MLDT_ACTIONS = frozenset(("walk", "find", "open", "close", "grab", "putin", "putback", "switchon"))
 
-_EMPTY: dict = {}
-_HANDS = ("HOLDS_RH", "HOLDS_LH")
+EMPTY: dict = {}                       # what an edge lookup with no edges gives (shared: never written)
+HANDS = ("HOLDS_RH", "HOLDS_LH")       # the two hand relations, right first (VirtualHome's order)
 
 # Named options (docs/protocol-fidelity.md). The first three are fixes of VirtualHome bugs that change
 # final graphs; `vh` runs VirtualHome's own graphs unless they are asked for, `mldt` always has them.
@@ -88,10 +88,10 @@ class State:
     def __init__(self, scene, options: frozenset = frozenset()):
         self.scene = scene
         self.char = scene.character_id
-        self._out = dict(scene._out)      # relation -> {node: {target: None}}; inner dicts shared
-        self._inn = dict(scene._inn)      # relation -> {node: {source: None}}
-        self._owned: set = set()          # (relation, node, direction) whose inner dict is ours
-        self._states = scene._states      # node -> frozenset of states
+        self._out = dict(scene.out_edges)     # relation -> {node: {target: None}}; inner dicts shared
+        self._inn = dict(scene.in_edges)      # relation -> {node: {source: None}}
+        self._owned: set = set()              # (relation, node, direction) whose inner dict is ours
+        self._states = scene.node_states      # node -> frozenset of states
         self._states_owned = False
         self.memo: dict[int, tuple[int, str]] = {}   # grab memo: obj -> (support, relation)
         self.options = frozenset(options)
@@ -99,32 +99,32 @@ class State:
 
     # ---- reading -------------------------------------------------------------------------------
     def targets(self, node: int, rel: str):
-        return self._out[rel].get(node, _EMPTY)
+        return self._out[rel].get(node, EMPTY)
 
     def sources(self, node: int, rel: str):
-        return self._inn[rel].get(node, _EMPTY)
+        return self._inn[rel].get(node, EMPTY)
 
     def has_edge(self, src: int, rel: str, dst: int) -> bool:
-        return dst in self._out[rel].get(src, _EMPTY)
+        return dst in self._out[rel].get(src, EMPTY)
 
     def states(self, node: int) -> frozenset:
         return self._states[node]
 
     def props(self, node: int) -> frozenset:
-        return self.scene._props[node]
+        return self.scene.node_props[node]
 
     def cls(self, node: int) -> str:
-        return self.scene._class[node]
+        return self.scene.node_class[node]
 
     def is_room(self, node: int) -> bool:
-        return node in self.scene._rooms
+        return node in self.scene.room_set
 
     def label(self, node: int) -> str:
-        return f"<{self.scene._class[node]}> ({node})"
+        return f"<{self.scene.node_class[node]}> ({node})"
 
     def room_of(self, node: int) -> int | None:
         """Ref 1.3: the node if a room; with several INSIDE parents the first room; else up the chain."""
-        rooms = self.scene._rooms
+        rooms = self.scene.room_set
         seen = set()
         while node not in rooms:
             parents = self._out["INSIDE"].get(node)
@@ -138,12 +138,22 @@ class State:
                 return None
         return node
 
+    def location_of(self, node: int) -> int:
+        """MLDT's one INSIDE parent: the first non-room INSIDE parent (a container), else the room."""
+        for parent in self._out["INSIDE"].get(node, EMPTY):
+            if parent not in self.scene.room_set:
+                return parent
+        room = self.room_of(node)
+        if room is None:
+            raise KeyError(f"node {node} has no INSIDE path to a room")
+        return room
+
     def is_close(self, node: int) -> bool:
         """Ref 1.3 loose rule: CLOSE char->n, or CLOSE char->x with CLOSE x->n or ON n->x."""
-        near = self._out["CLOSE"].get(self.char, _EMPTY)
+        near = self._out["CLOSE"].get(self.char, EMPTY)
         if node in near:
             return True
-        for other in (self._inn["CLOSE"].get(node, _EMPTY), self._out["ON"].get(node, _EMPTY)):
+        for other in (self._inn["CLOSE"].get(node, EMPTY), self._out["ON"].get(node, EMPTY)):
             if len(other) < len(near):
                 if any(x in near for x in other):
                     return True
@@ -152,25 +162,25 @@ class State:
         return False
 
     def is_facing(self, node: int) -> bool:
-        facing = self._out["FACING"].get(self.char, _EMPTY)
-        return node in facing or any(node in self._out["FACING"].get(x, _EMPTY) for x in facing)
+        facing = self._out["FACING"].get(self.char, EMPTY)
+        return node in facing or any(node in self._out["FACING"].get(x, EMPTY) for x in facing)
 
     def held(self) -> list[int]:
-        return [h for hand in _HANDS for h in self._out[hand].get(self.char, _EMPTY)]
+        return [h for hand in HANDS for h in self._out[hand].get(self.char, EMPTY)]
 
     def holding(self, node: int) -> bool:
-        return any(node in self._out[hand].get(self.char, _EMPTY) for hand in _HANDS)
+        return any(node in self._out[hand].get(self.char, EMPTY) for hand in HANDS)
 
     def free_hand(self) -> str | None:
-        for hand in _HANDS:
+        for hand in HANDS:
             if not self._out[hand].get(self.char):
                 return hand
         return None
 
     def inside_closed(self, node: int, opened=()) -> bool:
         """Ref 1.3: a *direct* INSIDE parent that is not a room and is CLOSED (and not in `opened`)."""
-        return any(p not in self.scene._rooms and "CLOSED" in self._states[p] and p not in opened
-                   for p in self._out["INSIDE"].get(node, _EMPTY))
+        return any(p not in self.scene.room_set and "CLOSED" in self._states[p] and p not in opened
+                   for p in self._out["INSIDE"].get(node, EMPTY))
 
     def near(self, node: int) -> bool:
         """Close enough to operate `node`: `is_close`, or under UNITY anywhere in the node's room (the
@@ -186,18 +196,18 @@ class State:
             if (rel, None, direction) not in self._owned:
                 table[rel] = dict(table[rel])
                 self._owned.add((rel, None, direction))
-            table[rel][node] = dict(table[rel].get(node, _EMPTY))
+            table[rel][node] = dict(table[rel].get(node, EMPTY))
             self._owned.add(key)
         return table[rel][node]
 
     def add_edge(self, src: int, rel: str, dst: int) -> None:
-        if dst in self._out[rel].get(src, _EMPTY):
+        if dst in self._out[rel].get(src, EMPTY):
             return
         self._inner(self._out, rel, src, "o")[dst] = None
         self._inner(self._inn, rel, dst, "i")[src] = None
 
     def remove_edge(self, src: int, rel: str, dst: int) -> None:
-        if dst not in self._out[rel].get(src, _EMPTY):
+        if dst not in self._out[rel].get(src, EMPTY):
             return
         del self._inner(self._out, rel, src, "o")[dst]
         del self._inner(self._inn, rel, dst, "i")[src]
@@ -210,9 +220,9 @@ class State:
     def clear_edges(self, node: int, rels) -> None:
         """Delete every edge of these relations touching `node`, in both directions."""
         for rel in rels:
-            for dst in list(self._out[rel].get(node, _EMPTY)):
+            for dst in list(self._out[rel].get(node, EMPTY)):
                 self.remove_edge(node, rel, dst)
-            for src in list(self._inn[rel].get(node, _EMPTY)):
+            for src in list(self._inn[rel].get(node, EMPTY)):
                 self.remove_edge(src, rel, node)
 
     def set_states(self, node: int, drop=(), add=()) -> None:
@@ -225,9 +235,9 @@ class State:
         """Every edge: the scene's surviving edges in scene order, then the new ones (by relation,
         then source and target in the order they were first indexed)."""
         if not self._owned:
-            return list(self.scene._edges)
-        out, known = self._out, self.scene._edge_set
-        kept = [e for e in self.scene._edges if e[2] in out[e[1]].get(e[0], _EMPTY)]
+            return list(self.scene.edges)
+        out, known = self._out, self.scene.edge_set
+        kept = [e for e in self.scene.edges if e[2] in out[e[1]].get(e[0], EMPTY)]
         new = [(src, rel, dst) for rel in RELATIONS for src, dsts in out[rel].items() for dst in dsts
                if (src, rel, dst) not in known]
         return kept + new
@@ -263,7 +273,7 @@ def atom_holds(st: State, atom: tuple) -> bool:
 
 def short_name(st: State, node: int) -> str:
     """`plate(80)`: how details and traces name a node."""
-    return f"{st.scene._class.get(node, '?')}({node})"
+    return f"{st.scene.node_class.get(node, '?')}({node})"
 
 
 def _names(st: State, nodes) -> str:

@@ -84,10 +84,16 @@ class GoalError(ValueError):
 # ---- scenes -------------------------------------------------------------------------------------------
 
 class Scene:
-    """An immutable, indexed VirtualHome environment graph. Build it with `Scene.from_graph`."""
+    """An immutable, indexed VirtualHome environment graph. Build it with `Scene.from_graph`.
 
-    __slots__ = ("_nodes", "_index", "_edges", "_out", "_inn", "_states", "_props", "_class", "_rooms",
-                 "_body_parts", "_by_class", "character_id", "_edge_set")
+    Its indexes are plain attributes, read (never written) by the executor's `rules.State` and
+    `actions.py`, whose every step reads them: `edges` (the (source, relation, target) triples, in
+    edge order) and `edge_set`, `out_edges` / `in_edges` (relation -> node -> {target / source:
+    None}, in edge order), `node_states`, `node_props` (id -> frozenset), `node_class` (id -> class
+    name), `room_set` (the room ids), `body_parts` (the BODY_PART ids, in node order)."""
+
+    __slots__ = ("_nodes", "_index", "edges", "out_edges", "in_edges", "node_states", "node_props", "node_class",
+                 "room_set", "body_parts", "_by_class", "character_id", "edge_set")
 
     def __init__(self):
         raise TypeError("use Scene.from_graph(graph)")
@@ -124,19 +130,19 @@ class Scene:
         return scene
 
     def _build(self, nodes: tuple, index: dict, edges: tuple) -> None:
-        self._nodes, self._index, self._edges = nodes, index, edges
-        self._edge_set = frozenset(edges)
+        self._nodes, self._index, self.edges = nodes, index, edges
+        self.edge_set = frozenset(edges)
         out: dict[str, dict] = {rel: {} for rel in RELATIONS}
         inn: dict[str, dict] = {rel: {} for rel in RELATIONS}
         for src, rel, dst in edges:
             out[rel].setdefault(src, {})[dst] = None
             inn[rel].setdefault(dst, {})[src] = None
-        self._out, self._inn = out, inn
-        self._states = {n["id"]: frozenset(n["states"]) for n in nodes}
-        self._props = {n["id"]: frozenset(n["properties"]) for n in nodes}
-        self._class = {n["id"]: n["class_name"] for n in nodes}
-        self._rooms = frozenset(n["id"] for n in nodes if n.get("category") == ROOMS_CATEGORY)
-        self._body_parts = tuple(n["id"] for n in nodes if "BODY_PART" in n["properties"])
+        self.out_edges, self.in_edges = out, inn
+        self.node_states = {n["id"]: frozenset(n["states"]) for n in nodes}
+        self.node_props = {n["id"]: frozenset(n["properties"]) for n in nodes}
+        self.node_class = {n["id"]: n["class_name"] for n in nodes}
+        self.room_set = frozenset(n["id"] for n in nodes if n.get("category") == ROOMS_CATEGORY)
+        self.body_parts = tuple(n["id"] for n in nodes if "BODY_PART" in n["properties"])
         by_class: dict[str, list] = {}
         for n in nodes:
             by_class.setdefault(n["class_name"], []).append(n["id"])
@@ -148,16 +154,16 @@ class Scene:
         problems = []
         if self.character_id is None:
             problems.append("no node has class_name 'character' (the agent)")
-        if not self._rooms:
+        if not self.room_set:
             problems.append("no node has category 'Rooms'")
         state = State(self)
         for n in self._nodes:
-            nid, states = n["id"], self._states[n["id"]]
+            nid, states = n["id"], self.node_states[n["id"]]
             if {"OPEN", "CLOSED"} <= states:
                 problems.append(f"node {nid} ({n['class_name']}): states has both OPEN and CLOSED")
             if {"ON", "OFF"} <= states:
                 problems.append(f"node {nid} ({n['class_name']}): states has both ON and OFF")
-            if nid not in self._rooms and state.room_of(nid) is None:
+            if nid not in self.room_set and state.room_of(nid) is None:
                 problems.append(f"node {nid} ({n['class_name']}): no INSIDE path to a room")
         return problems
 
@@ -165,7 +171,7 @@ class Scene:
     def to_graph(self) -> dict:
         """The VirtualHome JSON (a fresh copy): nodes in graph order, edges in edge order."""
         return {"nodes": [_copy_node(n) for n in self._nodes],
-                "edges": [{"from_id": s, "relation_type": r, "to_id": t} for s, r, t in self._edges]}
+                "edges": [{"from_id": s, "relation_type": r, "to_id": t} for s, r, t in self.edges]}
 
     def has_node(self, node_id: int) -> bool:
         return node_id in self._index
@@ -178,13 +184,13 @@ class Scene:
         return tuple(n["id"] for n in self._nodes)
 
     def class_of(self, node_id: int) -> str:
-        return self._class[node_id]
+        return self.node_class[node_id]
 
     def states_of(self, node_id: int) -> frozenset:
-        return self._states[node_id]
+        return self.node_states[node_id]
 
     def properties_of(self, node_id: int) -> frozenset:
-        return self._props[node_id]
+        return self.node_props[node_id]
 
     def ids_of_class(self, class_name: str) -> tuple[int, ...]:
         """Every node of the class, in graph node order."""
@@ -192,18 +198,18 @@ class Scene:
 
     @property
     def rooms(self) -> tuple[int, ...]:
-        return tuple(n["id"] for n in self._nodes if n["id"] in self._rooms)
+        return tuple(n["id"] for n in self._nodes if n["id"] in self.room_set)
 
     def is_room(self, node_id: int) -> bool:
-        return node_id in self._rooms
+        return node_id in self.room_set
 
     def targets(self, node_id: int, relation: str) -> tuple[int, ...]:
         """Nodes that `node_id` has a `relation` edge to, in edge order."""
-        return tuple(self._out[relation].get(node_id, ()))
+        return tuple(self.out_edges[relation].get(node_id, ()))
 
     def sources(self, node_id: int, relation: str) -> tuple[int, ...]:
         """Nodes with a `relation` edge to `node_id`, in edge order."""
-        return tuple(self._inn[relation].get(node_id, ()))
+        return tuple(self.in_edges[relation].get(node_id, ()))
 
     def inside_parents(self, node_id: int) -> tuple[int, ...]:
         return self.targets(node_id, "INSIDE")
@@ -213,15 +219,15 @@ class Scene:
 
     def location_of(self, node_id: int) -> int:
         """MLDT's one INSIDE parent: the first non-room INSIDE parent (a container), else the room."""
-        return _location(State(self), node_id)
+        return State(self).location_of(node_id)
 
     def object_locations(self, classes: Iterable[str]) -> list[tuple[int, int]]:
         """(instance, location_of) for every instance of each class, classes in the order given."""
         st = State(self)
-        return [(obj, _location(st, obj)) for c in classes for obj in self.ids_of_class(c)]
+        return [(obj, st.location_of(obj)) for c in classes for obj in self.ids_of_class(c)]
 
     def __repr__(self) -> str:
-        return f"<Scene: {len(self._nodes)} nodes, {len(self._edges)} edges, character {self.character_id}>"
+        return f"<Scene: {len(self._nodes)} nodes, {len(self.edges)} edges, character {self.character_id}>"
 
 
 def _copy_node(node: dict) -> dict:
@@ -294,16 +300,6 @@ def _normalize_edge(raw, pos: int, index: dict, problems: list | None) -> tuple 
             problems.extend(f"edge {pos} ({src} {rel} {dst}): {b}" for b in bad)
         return None
     return (src, rel_up, dst)
-
-
-def _location(st: State, obj: int) -> int:
-    for parent in st.targets(obj, "INSIDE"):
-        if not st.is_room(parent):
-            return parent
-    room = st.room_of(obj)
-    if room is None:
-        raise KeyError(f"node {obj} has no INSIDE path to a room")
-    return room
 
 
 # ---- script lines -------------------------------------------------------------------------------------
@@ -402,7 +398,8 @@ def _render(step: Step, k: int) -> str:
     return " ".join([f"[{step.action.upper()}]"] + [f"<{n}> ({i})" for n, i in step.args] + [f"[{k}]"])
 
 
-def _line(action: str, scene: Scene, *ids: int) -> str:
+def step_line(action: str, scene: Scene, *ids: int) -> str:
+    """The script line of `action` on these ids, each named by its class: `[walk] <kitchen> (50)`."""
     return format_step(Step(action, tuple((scene.class_of(i), i) for i in ids)))
 
 
@@ -416,7 +413,7 @@ class GoalKey(NamedTuple):
     target: int             # target / state node / sit target
 
 
-_EDGE_KINDS = {"on": "ON", "inside": "INSIDE", "offon": "ON", "offinside": "INSIDE"}
+EDGE_KINDS = {"on": "ON", "inside": "INSIDE", "offon": "ON", "offinside": "INSIDE"}   # goal kind -> relation
 _STATE_KINDS = {"turnon": "ON", "turnoff": "OFF", "open": "OPEN", "closed": "CLOSED"}
 
 
@@ -428,7 +425,7 @@ def parse_goal_key(key: str) -> GoalKey:
             return GoalKey(key, kind, None, None, int(parts[1]))
         if kind == "sit" and len(parts) == 3:
             return GoalKey(key, kind, None, int(parts[1]), int(parts[2]))
-        if kind in _EDGE_KINDS and len(parts) >= 3:
+        if kind in EDGE_KINDS and len(parts) >= 3:
             return GoalKey(key, kind, "_".join(parts[1:-1]), None, int(parts[-1]))
         if kind in ("holds", "close") and len(parts) >= 3:
             return GoalKey(key, kind, "_".join(parts[1:-1]), int(parts[-1]), int(parts[-1]))
@@ -439,18 +436,20 @@ def parse_goal_key(key: str) -> GoalKey:
                     f"holds_/close_<class>_<char id>, sit_<char id>_<id>")
 
 
-def _parse_goal(goal: Mapping[str, int]) -> tuple[tuple[GoalKey, int], ...]:
+def parse_goal(goal: Mapping[str, int]) -> tuple[tuple[GoalKey, int], ...]:
+    """(parsed key, required count) for every key of a goal dict, in its order (GoalError on a bad key)."""
     return tuple((parse_goal_key(k), int(v)) for k, v in goal.items())
 
 
-def _count(st: State, gk: GoalKey, required: int) -> tuple[int, int]:
+def goal_count(st: State, gk: GoalKey, required: int) -> tuple[int, int]:
+    """(met, required) of one goal key in a state, as `check_goal` counts it (the oracle plans with it)."""
     kind = gk.kind
     if kind in _STATE_KINDS:
-        states = st._states.get(gk.target, frozenset())
+        states = st.states(gk.target) if gk.target in st.scene.node_states else frozenset()
         return (1 if _STATE_KINDS[kind] in states else 0), required
-    if kind in _EDGE_KINDS:
-        classes = st.scene._class
-        n = sum(1 for s in st.sources(gk.target, _EDGE_KINDS[kind])
+    if kind in EDGE_KINDS:
+        classes = st.scene.node_class
+        n = sum(1 for s in st.sources(gk.target, EDGE_KINDS[kind])
                 if classes.get(s) == gk.cls or str(s) == gk.cls)
         if kind.startswith("off"):
             return (1 if n == 0 else 0), 1
@@ -458,17 +457,17 @@ def _count(st: State, gk: GoalKey, required: int) -> tuple[int, int]:
     if kind == "sit":
         return (1 if st.has_edge(gk.src, "SITTING", gk.target) else 0), required
     rels = ("HOLDS_RH", "HOLDS_LH") if kind == "holds" else ("CLOSE",)
-    classes = st.scene._class
+    classes = st.scene.node_class
     return sum(1 for rel in rels for t in st.targets(gk.src, rel) if classes.get(t) == gk.cls), required
 
 
 def _status(st: State, keys) -> dict[str, tuple[int, int]]:
-    return {gk.key: _count(st, gk, req) for gk, req in keys}
+    return {gk.key: goal_count(st, gk, req) for gk, req in keys}
 
 
 def _met(st: State, keys) -> bool:
     for gk, req in keys:
-        met, need = _count(st, gk, req)
+        met, need = goal_count(st, gk, req)
         if met < need:
             return False
     return True
@@ -484,7 +483,7 @@ def check_goal(graph_or_scene, goal: Mapping[str, int]) -> dict[str, tuple[int, 
         scene = graph_or_scene if isinstance(graph_or_scene, Scene) else \
             Scene.from_graph(graph_or_scene, validate=False)
         st = State(scene)
-    return _status(st, _parse_goal(goal))
+    return _status(st, parse_goal(goal))
 
 
 def goal_met(status: Mapping[str, tuple[int, int]]) -> bool:
@@ -540,8 +539,8 @@ def _state_graph(st: State) -> dict:
     scene, nodes = st.scene, []
     for n in scene._nodes:
         node = _copy_node(n)
-        now = st._states[n["id"]]
-        if now is not scene._states[n["id"]] and now != scene._states[n["id"]]:
+        now = st.states(n["id"])
+        if now is not scene.node_states[n["id"]] and now != scene.node_states[n["id"]]:
             node["states"] = [s for s in n["states"] if s in now] + sorted(now - set(n["states"]))
         nodes.append(node)
     return {"nodes": nodes, "edges": [{"from_id": s, "relation_type": r, "to_id": t} for s, r, t in st.edges()]}
@@ -572,7 +571,7 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     if options - set(OPTIONS):
         raise ValueError(f"unknown option(s) {', '.join(sorted(options - set(OPTIONS)))}; "
                          f"choose from {', '.join(OPTIONS)}")
-    keys = _parse_goal(goal) if goal is not None else None
+    keys = parse_goal(goal) if goal is not None else None
     st = State(scene, options)
     done: list[tuple] = []          # successful (function, ids), for the wrong-order replay
     skipped: list = []
@@ -585,7 +584,7 @@ def execute(scene: Scene, plan: list, goal: Mapping[str, int] | None = None, rul
     if not reached:
         limit = len(plan) if max_steps is None else min(len(plan), max_steps)
         for i in range(limit):
-            fail = _run_line(st, plan[i], i, mldt, done, mismatches)
+            fail = run_line(st, plan[i], i, mldt, done, mismatches)
             if observer is not None:
                 _observe(observer, i, plan[i], fail, st)
             if fail is not None:
@@ -615,12 +614,13 @@ def _observe(observer, i: int, line, fail: tuple | None, st: State) -> None:
     observer.step(i, line, step, None if fail is None else fail[:2], st)
 
 
-def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list | None = None
-              ) -> tuple[str, str, Step | None, rules.Fail | None] | None:
-    """Run one plan line on `st`; None on success, else (error type, message, the parsed Step or
-    None, the failed check's rules.Fail or None), the last two for `Execution.detail`. Under UNITY a
-    name that is not the id's class is looked up by id alone (as the paper's code and Unity do) and
-    noted in `mismatches`."""
+def run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list | None = None
+             ) -> tuple[str, str, Step | None, rules.Fail | None] | None:
+    """Run plan line `i` (a script line or a Step) on `st`, as `execute` does; None on success, else
+    (error type, message, the parsed Step or None, the failed check's rules.Fail or None), the last
+    two for `Execution.detail`. `mldt` picks the rule set; `done` collects the successful steps (the
+    wrong-order check replays them). Under UNITY a name that is not the id's class is looked up by id
+    alone (as the paper's code and Unity do) and noted in `mismatches`. The oracle plans with it."""
     step = line if isinstance(line, Step) else parse_line(line)
     if isinstance(step, ScriptError):
         return step.error_type, f'{step.message} when executing "{str(line).strip()}"', None, None
@@ -631,7 +631,7 @@ def _run_line(st: State, line, i: int, mldt: bool, done: list, mismatches: list 
     scene = st.scene
     ids = []
     for name, nid in step.args:
-        cls = scene._class.get(nid)
+        cls = scene.node_class.get(nid)
         if cls is None:
             return ("unknown_object", f'<{name}> ({nid}) cannot be found when executing "{_render(step, i + 1)}"',
                     step, None)
@@ -662,9 +662,9 @@ def _detail(st: State, rules_name: str, step: Step | None, fail: rules.Fail | No
         return rules.failure_detail(st, fail, [nid for _, nid in step.args])
     scene = st.scene
     for name, nid in step.args:
-        cls = scene._class.get(nid)
+        cls = scene.node_class.get(nid)
         if cls is None or (not _same_name(cls, name) and UNITY not in st.options):
-            same = [n for n in scene.node_ids() if _same_name(scene._class[n], name)]
+            same = [n for n in scene.node_ids() if _same_name(scene.node_class[n], name)]
             there = f"node {nid} is {rules.short_name(st, nid)}" if cls else f"no node has id {nid}"
             shown = ", ".join(map(str, same[:8])) + (", ..." if len(same) > 8 else "")
             return f"{there}; " + (f"the scene's {name} ids: {shown}" if same else f"the scene has no {name}")
@@ -674,7 +674,7 @@ def _detail(st: State, rules_name: str, step: Step | None, fail: rules.Fail | No
 
 
 def _same_name(cls: str, name: str) -> bool:
-    """_run_line's test of a step's object name against the id's class (written inline there: it runs
+    """run_line's test of a step's object name against the id's class (written inline there: it runs
     for every argument of every step)."""
     return cls == name or cls.lower().replace("_", "") == name.replace("_", "")
 

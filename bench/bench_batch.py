@@ -1,4 +1,4 @@
-"""Batched decoding (llm_batch.py) against one call at a time: byte identity and speed.
+"""Batched decoding (batched.py) against one call at a time: byte identity and speed.
 
 Takes N shipped prompts, a seeded sample of the fine-tuned MLDT row's action-level calls (short
 prompts, short answers: the calls the fine-tuned rows make most), and answers each twice with the
@@ -32,9 +32,9 @@ sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
 import kit  # noqa: E402
-import llm  # noqa: E402
-import transcripts  # noqa: E402
-import llm_batch  # noqa: E402
+from backends import llm  # noqa: E402
+from backends import transcripts  # noqa: E402
+from backends import batched as batching  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "batch.json"
 STORE = ROOT / "data" / "transcripts" / "smollm2-135m+smollm2-135m-mldt.jsonl.gz"
@@ -107,11 +107,11 @@ def main(argv=None) -> int:
     calls = sample_calls(args.prompts, args.seed)
     if args.max_tokens:
         calls = [{**call, "max_tokens": min(call["max_tokens"], args.max_tokens)} for call in calls]
-    batched = llm_batch.BatchedLlamaBackend(args.model, slots=args.slots,
-                                            **({"adapter": str(ADAPTER)} if args.adapter else {}))
+    batched = batching.BatchedLlamaBackend(args.model, slots=args.slots,
+                                           **({"adapter": str(ADAPTER)} if args.adapter else {}))
     sequential = batched.sequential
     if args.adapter:          # batch the adapter's calls anyway, to count what that would change
-        batched._scheduler = llm_batch._Scheduler(sequential.llama, args.slots, sequential.n_ctx, lora=True)
+        batched._scheduler = batching._Scheduler(sequential.llama, args.slots, sequential.n_ctx, lora=True)
         batched._batched = True
     one, one_wall, one_cpu = answer(sequential.complete, calls, 1)
     many, many_wall, many_cpu = answer(batched.complete, calls, args.slots)

@@ -33,8 +33,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import evaluate  # noqa: E402
-from llm_batch import common_prefix  # noqa: E402
-import metrics  # noqa: E402
+import runs  # noqa: E402
+from backends.batched import common_prefix  # noqa: E402
+import report  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench" / "eval.json"
 OUT_REQUESTS = evaluate.ROOT / "results" / "bench" / "eval_requests.json"
@@ -56,7 +57,7 @@ def dataset_row(records: list[dict], wall: float | None = None) -> dict:
            "calls_per_task": sum(r["calls"] for r in records) / n,
            "tokens_in_per_task": sum(r["tokens_in"] for r in records) / n,
            "tokens_out_per_task": sum(r["tokens_out"] for r in records) / n,
-           "sr": metrics.metrics(records)["sr"],
+           "sr": report.metrics(records)["sr"],
            "projected_seconds_per_100_tasks": 100 * task_s / n}
     if wall is not None:
         row.update(wall_seconds=wall, setup_seconds=wall - task_s)
@@ -79,7 +80,7 @@ def bench(backend, methods, tasks: int, demos: int, model: str, datasets=evaluat
         rows = {}
         for dataset in datasets:
             started = time.perf_counter()
-            records = evaluate.evaluate_dataset(
+            records = runs.evaluate_dataset(
                 dataset, method, None if method == "oracle" else backend, SCRATCH / method / dataset,
                 demos=0 if method == "oracle" else demos, limit=tasks, model=model, progress=False)
             rows[dataset] = dataset_row(records, time.perf_counter() - started)

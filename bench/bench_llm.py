@@ -28,10 +28,10 @@ sys.path.insert(0, str(ROOT))
 
 import fetch  # noqa: E402
 import kit  # noqa: E402
-import grammar  # noqa: E402
+from backends import grammar  # noqa: E402
 import backends  # noqa: E402
-import llm  # noqa: E402
-import transcripts  # noqa: E402
+from backends import llm  # noqa: E402
+from backends import transcripts  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "llm.json"
 HEADER = ("from actions import walk <obj>, grab <obj>, switchon <obj>, open <obj>, close <obj>, "
@@ -213,7 +213,7 @@ if sys.argv[1] == "no-extra-bufts":                    # the notes' AMX workarou
     def patched():
         params = default(); params.use_extra_bufts = False; return params
     lc.llama_model_default_params = patched
-import llm
+from backends import llm
 text = backends.open_backend("smollm2-135m", n_ctx=1024).complete({prompt!r}, 48).text
 print(json.dumps(hashlib.sha256(text.encode()).hexdigest()))
 """

@@ -20,7 +20,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import datagen  # noqa: E402
-import demos as D  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
 
@@ -53,8 +52,8 @@ def bench(queries: int) -> dict:
                 prompts_3[record["level"]] = max(prompts_3.get(record["level"], 0), count(record["prompt"]))
     lengths_seconds = time.perf_counter() - started
     retrieval = {}
-    for name in D.POOLS:
-        pool = D.load_pool(name)
+    for name in P.POOLS:
+        pool = P.load_pool(name)
         todo = [units[name][i % len(units[name])] for i in range(queries)]
         started = time.perf_counter()
         for query in todo:

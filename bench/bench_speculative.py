@@ -33,7 +33,7 @@ sys.path.insert(0, str(ROOT))
 import fetch  # noqa: E402
 import kit  # noqa: E402
 import backends  # noqa: E402
-import transcripts  # noqa: E402
+from backends import transcripts  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "speculative.json"
 STORE = ROOT / "data" / "transcripts" / "smollm2-135m.jsonl.gz"

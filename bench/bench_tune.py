@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import tune  # noqa: E402
+from tuning import tune  # noqa: E402
 
 
 def measure(base, examples: list[dict], config: tune.TrainConfig, precision: str, seconds: float,

@@ -27,7 +27,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-import tune  # noqa: E402
+from tuning import tune  # noqa: E402
 
 
 def worst_batch(tokenizer, method: str, config: tune.TrainConfig) -> list[dict]:

@@ -14,8 +14,8 @@ of each cell's share, the rest drawn from the cell's other tasks. Each row's sam
 with the real model, in this process, one core each (llama.cpp runs one thread here):
 
 - before: one task at a time, every completion in full (`loop_stop=false`, no batching);
-- after: the runaway stop on and `--parallel` tasks at once (llm_batch.py decodes their calls
-  together; a row with an adapter decodes one call at a time, see llm_batch.py), tasks of all four
+- after: the runaway stop on and `--parallel` tasks at once (batched.py decodes their calls
+  together; a row with an adapter decodes one call at a time, see batched.py), tasks of all four
   sets in one pool.
 
 Model core-seconds per task are the wall seconds of each pass over its tasks (one thread, so one

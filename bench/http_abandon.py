@@ -26,7 +26,7 @@ sys.path.insert(0, str(ROOT))
 import backends  # noqa: E402
 import fetch  # noqa: E402
 import kit  # noqa: E402
-import llm  # noqa: E402
+from backends import llm  # noqa: E402
 
 LONG = "grab plate(id:1) in cabinet(id:2)\n" * 8          # loops until the cap without the runaway stop
 SHORT = "# task: grab milk(id:401) in fridge(id:140)\ndef task():\n"

@@ -27,8 +27,8 @@ sys.path.insert(0, str(ROOT))
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import backends  # noqa: E402
-import metrics  # noqa: E402
-import transcripts  # noqa: E402
+import report  # noqa: E402
+from backends import transcripts  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
 
@@ -60,7 +60,7 @@ def call_accuracy(tasks: list, store, args) -> list[dict]:
             for level, prompt, answer in mldt.reference_outputs(task, "mldt", demos=args.demos, max_tokens=MAX_TOKENS):
                 parse, marker = parsers[level]
                 text = backend.complete(prompt, MAX_TOKENS[level], stop=mldt.STOP[level]).text
-                counts[level][0] += parse(P.truncate(text, marker)[0])[0] == parse(answer)[0]
+                counts[level][0] += P.read_answer(text, marker, parse, prompt).parsed == parse(answer)[0]
                 counts[level][1] += 1
             print(f"  calls penalty {penalty}: {task.task_id} {counts}", file=sys.stderr, flush=True)
         rows += [{"level": level, "repeat_penalty": penalty, "exact": exact, "calls": n}
@@ -99,7 +99,7 @@ def main(argv=None) -> int:
                 records.append(evaluate.run_task(task, planner, backend))
                 print(f"  {method} penalty {penalty}: {task.task_id} success={records[-1]['success']}",
                       file=sys.stderr, flush=True)
-            summary = metrics.metrics(records)
+            summary = report.metrics(records)
             rows.append({"method": method, "repeat_penalty": penalty, "tasks": len(records),
                          "successes": sum(bool(r["success"]) for r in records),
                          "executable": sum(bool(r["executable"]) for r in records),

@@ -1,4 +1,4 @@
-"""Prefix reuse beyond consecutive calls (llm_prefix.py, `prefix_cache=MB`): byte identity and saving.
+"""Prefix reuse beyond consecutive calls (prefixes.py, `prefix_cache=MB`): byte identity and saving.
 
 Takes the shipped MLDT and MLDT-goal N=3 runs (data/transcripts/, the rows whose calls alternate
 between task-level and action-level prompts) and, for each of their four test sets, the first
@@ -13,7 +13,7 @@ this process each way.
 
 Then, without running the model, it counts the prompt tokens either way would prefill over every
 call of every shipped N=3 run (all tasks, in a live run's order), with the same rule as
-llm_prefix.PrefixCache but on states of the prompt tokens alone (the live states also hold the
+prefixes.PrefixCache but on states of the prompt tokens alone (the live states also hold the
 generated ones), so an estimate; on the calls measured above it is set beside the measured count.
 Writes results/bench/prefix_reuse.json.
 
@@ -39,8 +39,8 @@ import datagen  # noqa: E402
 import evaluate  # noqa: E402
 import fetch  # noqa: E402
 import kit  # noqa: E402
-import llm  # noqa: E402
-import llm_prefix  # noqa: E402
+from backends import llm  # noqa: E402
+from backends import prefixes  # noqa: E402
 import reproduce  # noqa: E402
 
 OUT = ROOT / "results" / "bench" / "prefix_reuse.json"
@@ -55,7 +55,7 @@ class _Calls(llm.Backend):
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         self.calls.append((prompt, max_tokens, tuple(stop), grammar, until))
-        return llm._ask(self.inner, prompt, max_tokens, stop, grammar, until)
+        return llm.ask(self.inner, prompt, max_tokens, stop, grammar, until)
 
 
 def n3_runs() -> dict:
@@ -85,7 +85,7 @@ def answer(backend: llm.LlamaBackend, runs: dict, cap: int, evals: list) -> dict
                 backend._prefix.saved.clear()
         for prompt, max_tokens, stop, grammar, until in calls:
             start = len(evals)
-            out.append(llm._ask(backend, prompt, min(max_tokens, cap), stop, grammar, until))
+            out.append(llm.ask(backend, prompt, min(max_tokens, cap), stop, grammar, until))
             prefilled.append(evals[start])
     return {"completions": out, "prefilled": prefilled, "cpu_s": time.process_time() - cpu,
             "wall_s": time.perf_counter() - wall}
@@ -96,12 +96,12 @@ def simulate(prompts: list[np.ndarray], capacity: float, per_token: float) -> in
     with states of the prompt tokens alone, `per_token` bytes each (capacity 0: off)."""
     live, saved, prefilled = np.zeros(0, dtype=np.intc), [], 0
     for prompt in prompts:
-        shared = llm_prefix.shared_prefix(live, prompt)
-        best = max([llm_prefix.shared_prefix(held, prompt) for held in saved], default=0)
-        if best >= shared + llm_prefix.MIN_GAIN:
+        shared = prefixes.shared_prefix(live, prompt)
+        best = max([prefixes.shared_prefix(held, prompt) for held in saved], default=0)
+        if best >= shared + prefixes.MIN_GAIN:
             shared = best
         prefilled += len(prompt) - min(shared, len(prompt) - 1)
-        saved = [held for held in saved if llm_prefix.shared_prefix(held, prompt) < len(held)] + [prompt]
+        saved = [held for held in saved if prefixes.shared_prefix(held, prompt) < len(held)] + [prompt]
         while sum(len(held) for held in saved) * per_token > capacity:
             saved.pop(0)
         live = prompt

@@ -9,7 +9,7 @@ repeat of its own prompt would leave in it: the whole prompt, the prompt's heade
 starts with it), its goal or task line, its last line (`def task():`), its body (from its last marker
 on) and the stop marker itself. Each completion is then parsed three ways: as the kit parsed it before
 the prompt split (strip, cut at the marker, parse), by the paper's rule taken literally on prompt +
-completion, and by the kit's parse path now (`prompts.after_prompt`). Writes
+completion, and by the kit's parse path now (`prompts.read_answer`). Writes
 results/bench/prompt_repeat.json and prints "N of N completions agree" per store; exits 1 if any differ.
 
 A stored completion ends at the first marker, so it cannot show what a model writes after it. `--live N`
@@ -28,10 +28,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import evaluate  # noqa: E402
-import llm  # noqa: E402
+from backends import llm  # noqa: E402
 import mldt  # noqa: E402
 import prompts as P  # noqa: E402
-from transcripts import TranscriptStore  # noqa: E402
+from backends.transcripts import TranscriptStore  # noqa: E402
 
 STORES = evaluate.ROOT / "data" / "transcripts"
 OUT = evaluate.ROOT / "results" / "bench" / "prompt_repeat.json"
@@ -66,7 +66,7 @@ def check(record: dict, counts: Counter) -> None:
     counts["marker_twice"] += text.count(marker) >= 2
     kit_before = parsed(text, marker, parse)
     paper = parsed((prompt + text).split(prompt)[-1], marker, parse)
-    kit_now = parsed(P.after_prompt(text, prompt), marker, parse)
+    kit_now = P.read_answer(text, marker, parse, prompt).parsed
     counts["agree"] += kit_before == paper == kit_now
 
 

@@ -3,7 +3,7 @@ transcript (as `make reproduce` does) under the rules before UNITY (rules.LEGACY
 row was first scored with) and under new ones (default: today's defaults, with UNITY), and per row the
 script counts the tasks whose outcome (success, executable, error type) changes and the tasks that
 would need model completions that the transcript store does not hold. The new rules are replayed as
-a rerun of the row would make its calls: with the runaway stop (runaway.py, shown not to change an
+a rerun of the row would make its calls: with the runaway stop (backends/runaway.py, shown not to change an
 outcome by bench/runaway_proof.py), so that the completions a rescore computed are found.
 
     python bench/rules_impact.py [--limit N] [--runs NAME,...] [--list] [--new OPTION,...]
@@ -22,11 +22,11 @@ sys.path.insert(0, str(ROOT))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
-import llm  # noqa: E402
+from backends import llm  # noqa: E402
 import mldt  # noqa: E402
 import reproduce  # noqa: E402
 import rules  # noqa: E402
-import runaway  # noqa: E402
+from backends import runaway  # noqa: E402
 
 NEW = sorted(rules.DEFAULT_OPTIONS["mldt"])
 

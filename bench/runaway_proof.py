@@ -1,4 +1,4 @@
-"""Does the runaway stop (runaway.py) ever change a task's outcome? Checked on every shipped run.
+"""Does the runaway stop (backends/runaway.py) ever change a task's outcome? Checked on every shipped run.
 
     .venv/bin/python bench/runaway_proof.py [--rule loop-v2] [--runs NAME ...] [--rules-now]
 
@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import datagen  # noqa: E402
 import evaluate  # noqa: E402
-import llm  # noqa: E402
+from backends import llm  # noqa: E402
 import reproduce  # noqa: E402
-import runaway  # noqa: E402
+from backends import runaway  # noqa: E402
 import sim  # noqa: E402
 
 OUT = evaluate.ROOT / "results" / "bench"

@@ -1,5 +1,6 @@
 """Shared helpers of the test suite: small hand-made scenes and tasks, LID-like random scenes, a
-scripted backend that answers perfectly, the real-model skip mark, and the command-line runner.
+scripted backend that answers perfectly, the test tiers' marks, the shipped tasks loaded once, and
+the command-line runner.
 
 Test modules import them by name (`from conftest import TASKS, reference_backend`); pytest puts this
 folder on sys.path before it collects them.
@@ -23,14 +24,13 @@ import pytest
 
 import fetch
 import course
+import datagen
 import grade
-import llm
+from backends import llm
 import mldt
 import oracle
 import sim
-import transcripts
-
-
+from backends import transcripts
 # --- tiny tasks, and a backend that answers them perfectly ----------------------------------------
 
 def node(node_id, cls, category, properties=(), states=()):
@@ -81,23 +81,36 @@ MODEL = fetch.MODELS[fetch.DEFAULT_MODEL]
 
 
 # A test that loads a real model is marked `model` (`@needs_model`, or pytestmark), one that runs the
-# whole pipeline `e2e`: `make test-fast` deselects both, and MLDT_TEST_FAST=1 (which it sets) makes any
+# whole pipeline or replays a whole shipped row `e2e`, one that needs the VirtualHome wheels `make peers`
+# fetches `peers`: `make test-fast` deselects all three, and MLDT_TEST_FAST=1 (which it sets) makes any
 # unmarked test that loads a model fail, so the fast tier stays model-free. A `model` test skips where
 # the default model is not fetched.
 needs_model = pytest.mark.model
 _MODEL_MISSING = fetch.verify(MODEL) is not None
 
 
-# Fixtures that load a real model or start a model server: a test using one is a `model` test.
-MODEL_FIXTURES = {"server_url", "local", "pair", "base", "gemma"}
+# Fixtures that load a real model, start a model server or copy the model's file (tests/test_foundation.py,
+# whose fetch of a truncated one downloads it again): a test using one is a `model` test.
+MODEL_FIXTURES = {"server_url", "local", "pair", "base", "gemma", "models_copy"}
+# The fixture that fetches VirtualHome's own executor into .peers/ (tests/test_vh_peers.py): `peers`.
+PEERS_FIXTURES = {"peers"}
 
 
 def pytest_collection_modifyitems(config, items):
     for item in items:
-        if MODEL_FIXTURES & set(getattr(item, "fixturenames", ())):
+        fixtures = set(getattr(item, "fixturenames", ()))
+        if MODEL_FIXTURES & fixtures:
             item.add_marker(pytest.mark.model)
+        if PEERS_FIXTURES & fixtures:
+            item.add_marker(pytest.mark.peers)
         if _MODEL_MISSING and item.get_closest_marker("model"):
             item.add_marker(pytest.mark.skip(reason="default model missing: run `make model`"))
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        # `make test` hands whole modules to its xdist workers (each module's fixtures, a loaded model
+        # or a replayed row, set up once) in this order (--no-loadscope-reorder): the modules with
+        # model, peers or e2e tests first, the quick ones last, to fill in while the last slow one runs
+        slow = {item.path for item in items if any(item.get_closest_marker(m) for m in ("model", "peers", "e2e"))}
+        items.sort(key=lambda item: item.path not in slow)
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -115,6 +128,20 @@ def _fast_tier_loads_no_model():
         yield
     finally:
         llm.LlamaBackend._load = original
+
+
+# --- the shipped tasks, loaded once ---------------------------------------------------------------
+
+@pytest.fixture(scope="session")
+def train_tasks() -> tuple:
+    """The 2,000 tasks of data/'s training split (seconds to load; tests only read them)."""
+    return tuple(datagen.load_tasks("train", "train"))
+
+
+@pytest.fixture(scope="session")
+def test_sets() -> dict:
+    """The 100 test tasks of each of data/'s four sets, by set (a tenth of a second a set)."""
+    return {dataset: tuple(datagen.load_tasks(dataset)) for dataset in datagen.DATASETS}
 
 
 # --- the command line -----------------------------------------------------------------------------

@@ -3,12 +3,14 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 from pathlib import Path
 
 import pytest
 
 import datagen
 import evaluate
+import runs
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -24,7 +26,7 @@ def bench_eval():
 def test_from_runs_estimates_the_tasks_left_from_each_sets_mean(tmp_path, bench_eval):
     for dataset, limit, seconds in (("indistribution", 2, 10.0), ("longtasks", 3, 20.0)):
         run_dir = tmp_path / "oracle-run" / dataset
-        evaluate.evaluate_dataset(dataset, "oracle", None, run_dir, limit=limit, progress=False)
+        runs.evaluate_dataset(dataset, "oracle", None, run_dir, limit=limit, progress=False)
         records = [json.loads(line) for line in (run_dir / "records.jsonl").read_text().splitlines()]
         (run_dir / "records.jsonl").write_text("".join(       # fixed times: 10 s and 20 s per task
             json.dumps({**r, "llm_seconds": seconds - 1.0, "kit_seconds": 1.0}) + "\n" for r in records))
@@ -47,7 +49,7 @@ def test_an_unstarted_set_counts_as_slower_as_it_runs_in_other_runs(tmp_path, be
     for name, dataset, seconds in (("a", "indistribution", 10.0), ("a", "longtasks", 20.0),
                                    ("b", "indistribution", 30.0)):
         run_dir = tmp_path / name / dataset
-        evaluate.evaluate_dataset(dataset, "oracle", None, run_dir, limit=2, progress=False)
+        runs.evaluate_dataset(dataset, "oracle", None, run_dir, limit=2, progress=False)
         records = [json.loads(line) for line in (run_dir / "records.jsonl").read_text().splitlines()]
         (run_dir / "records.jsonl").write_text("".join(
             json.dumps({**r, "llm_seconds": seconds, "kit_seconds": 0.0}) + "\n" for r in records))
@@ -58,18 +60,24 @@ def test_an_unstarted_set_counts_as_slower_as_it_runs_in_other_runs(tmp_path, be
     assert methods["a"]["unstarted_scale"] == {"novelscenes": 1.0, "noveltasks": 1.0}
 
 
-def test_a_finished_set_has_nothing_left(tmp_path, bench_eval):
-    evaluate.evaluate_dataset("indistribution", "oracle", None, tmp_path / "oracle-run" / "indistribution",
-                              progress=False)
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A folder holding an oracle run of every whole test set, oracle-run/<set>."""
+    root = tmp_path_factory.mktemp("finished")
+    for dataset in evaluate.DATASETS:
+        runs.evaluate_dataset(dataset, "oracle", None, root / "oracle-run" / dataset, progress=False)
+    return root
+
+
+def test_a_finished_set_has_nothing_left(tmp_path, bench_eval, finished):
+    shutil.copytree(finished / "oracle-run" / "indistribution", tmp_path / "oracle-run" / "indistribution")
     entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
     assert entry["datasets"]["indistribution"]["tasks"] == 100
     assert entry["datasets"]["indistribution"]["seconds_left"] == 0
     assert entry["unstarted_sets"] == ["novelscenes", "noveltasks", "longtasks"]
 
 
-def test_a_run_with_every_set_finished_has_nothing_left(tmp_path, bench_eval):
-    for dataset in evaluate.DATASETS:
-        evaluate.evaluate_dataset(dataset, "oracle", None, tmp_path / "oracle-run" / dataset, progress=False)
-    entry = bench_eval.from_runs(tmp_path)["methods"]["oracle-run"]
+def test_a_run_with_every_set_finished_has_nothing_left(bench_eval, finished):
+    entry = bench_eval.from_runs(finished)["methods"]["oracle-run"]
     assert entry["unstarted_sets"] == []
     assert entry["hours_left"] == 0

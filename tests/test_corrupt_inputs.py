@@ -18,8 +18,8 @@ import pytest
 import cli
 import datagen
 import evaluate
-import llm
-import transcripts
+from backends import llm
+from backends import transcripts
 import mldt
 import report
 from conftest import SETTINGS, TASKS, held_lock, reference_backend

@@ -7,6 +7,7 @@ import json
 import os
 import random
 import re
+import shutil
 import subprocess
 import sys
 import textwrap
@@ -324,13 +325,19 @@ def test_grading_export_assignment_and_trace_work_where_llama_cpp_cannot_be_impo
     assert check.returncode != 0                     # the block works: llama_cpp really was not importable
 
 
-@pytest.fixture()
-def rule_run(tmp_path):
+@pytest.fixture(scope="module")
+def rule_run_once(tmp_path_factory):
     """A real 4-task In-Distribution run of the rule-based example (no model): 1 success, 3 not."""
-    run = tmp_path / "run"
+    run = tmp_path_factory.mktemp("rule") / "run"
     assert cli.main(["eval", "--dataset", "indistribution", "--planner",
                      f"{ROOT / 'examples' / 'rule_planner.py'}:RulePlanner", "--limit", "4", "--run", str(run)]) == 0
     return run
+
+
+@pytest.fixture()
+def rule_run(rule_run_once, tmp_path):
+    """This test's own copy of that run (a run directory names no path of its own), to damage."""
+    return Path(shutil.copytree(rule_run_once, tmp_path / "run"))
 
 
 def test_a_forged_success_counts_for_nothing_in_the_report(rule_run, tmp_path):

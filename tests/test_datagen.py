@@ -207,7 +207,7 @@ def test_test_tasks_can_be_planned_subgoal_by_subgoal(records):
 
 
 def test_composes_rejects_an_object_locked_in_a_switched_on_appliance():
-    index = datagen._layout_index("layout00")
+    index = datagen.layout_index("layout00")
     stove, table = index["by_class"]["stove"][0], index["by_class"]["kitchentable"][0]
     counter, kitchen = index["by_class"]["kitchencounter"][0], index["by_class"]["kitchen"][0]
     chicken, pancake = index["max_id"] + 1, index["max_id"] + 2

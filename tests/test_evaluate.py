@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 
 import evaluate
-import llm
-import metrics
+from backends import llm
+import report
 import mldt
 import sim
 from conftest import SETTINGS, TASKS, held_lock, reference_backend, tiny_task
@@ -134,7 +134,7 @@ def test_prompt_too_long_is_recorded_and_the_run_goes_on(tmp_path):
     assert failed["error_type"] == evaluate.PROMPT_TOO_LONG and "9999" in failed["message"]
     assert not failed["executable"] and not failed["success"] and failed["plan"] == []
     assert all(r["success"] for i, r in enumerate(records) if i != 2)
-    assert metrics.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
+    assert report.metrics(records)["errors"] == {evaluate.PROMPT_TOO_LONG: 1}
 
 
 def test_tasks_to_do_are_ordered_by_their_first_prompt_and_records_come_back_in_task_order(tmp_path):
@@ -194,7 +194,8 @@ def test_a_backend_failure_mid_run_writes_no_record_for_that_task_and_a_resume_r
 KILL_SCRIPT = textwrap.dedent("""
     import sys, time
     sys.path[:0] = [{root!r}, {tests!r}]
-    import evaluate, llm, mldt
+    import evaluate, mldt
+    from backends import llm
     from conftest import TASKS, SETTINGS, reference_backend
     reference = reference_backend(TASKS)
     calls = []
@@ -245,7 +246,7 @@ def test_metrics_follow_the_papers_definitions():
     records = [record(True, True, [(1, 1)]), record(False, True, [(0, 2)]),        # empty plan: executable
                record(False, False, [(1, 2), (3, 1)], error="affordance"),
                record(False, False, [(0, 1)], error="prompt_too_long")]
-    m = metrics.metrics(records)
+    m = report.metrics(records)
     assert (m["sr"], m["exe"]) == (25.0, 50.0)
     assert m["errors"] == {"affordance": 1, "prompt_too_long": 1}
     # Micro recall caps surplus objects at the required count: (1 + 0 + 1 + 1 + 0) / (1 + 2 + 2 + 1 + 1).
@@ -259,24 +260,24 @@ def test_a_task_is_runaway_when_any_completion_ran_to_its_token_cap():
                dict(record(True, True), outputs=[{"finish_reason": "stop"}, {"finish_reason": "decided"}]),
                dict(record(False, False, error="missing_step"), outputs=[{"finish_reason": "length"}]),
                record(True, True)]                                    # a record without an outputs field
-    assert metrics.metrics(records)["runaway"] == 2
+    assert report.metrics(records)["runaway"] == 2
 
 
 def test_only_executable_tasks_with_no_step_count_as_empty_plans():
     records = [dict(record(False, True), plan=[]), dict(record(True, True), plan=["[walk] <sink> (1)"]),
                dict(record(False, False, error="prompt_too_long"), plan=[]), record(False, True)]
-    assert metrics.metrics(records)["empty_plans"] == 1
+    assert report.metrics(records)["empty_plans"] == 1
 
 
 def test_pooled_rates_over_400_tasks_are_multiples_of_a_quarter():
     records = [record(i % 7 == 0, i % 3 != 0) for i in range(400)]
-    m = metrics.metrics(records)
+    m = report.metrics(records)
     assert (m["sr"], m["exe"]) == (14.5, 66.5)        # 58 and 266 of the 400 tasks
 
 
 def test_min_step_bins_cover_every_record_once():
     records = [record(s % 2 == 0, True, min_steps=s) for s in (4, 9, 10, 25, 61, 130)]
-    bins = metrics.sr_by_min_steps(records)
+    bins = report.sr_by_min_steps(records)
     assert sum(b["n"] for b in bins) == len(records)
     assert [b["bin"] for b in bins] == ["0-9", "10-19", "20-29", "60-79", "100+"]
     assert bins[0]["sr"] == 50.0
@@ -314,4 +315,4 @@ def test_a_run_of_record_schema_1_still_loads_and_resumes(tmp_path):
     records = evaluate.run(TASKS, planner, None, tmp_path, SETTINGS, progress=False)
     assert [r["schema"] for r in records] == [1, 1] + [evaluate.RECORD_SCHEMA] * (len(TASKS) - 2)
     assert evaluate.RECORD_SCHEMA == 2 and "detail" not in records[0] and records[-1]["detail"] is None
-    assert metrics.metrics(records)["n"] == len(TASKS)
+    assert report.metrics(records)["n"] == len(TASKS)

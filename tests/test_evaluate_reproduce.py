@@ -10,10 +10,12 @@ import pytest
 import cli
 import evaluate
 import kit
+import live
 import report
 import reproduce
-import transcripts
+from backends import transcripts
 from conftest import TASKS, reference_backend
+from reproduce import Row, Spot
 from conftest import needs_model
 
 LOAD = {"indistribution": TASKS, "longtasks": TASKS[:3]}
@@ -24,18 +26,18 @@ load = lambda dataset: [t.__class__(t.task_id, dataset, t.scene, t.goal, t.min_s
 @pytest.fixture()
 def shipped(tmp_path):
     """A 'live' run (a scripted backend that fails t001 and t002) recorded, finished and shipped."""
-    live = reference_backend(load("indistribution") + load("longtasks"), broken={"t001", "t002"})
-    dirs = reproduce.live_run(plan=(("oracle", 0), ("embodied", 0)), out_root=tmp_path / "live",
-                              backend=live, load=load, progress=False, transcripts=tmp_path / "transcripts")
-    files = reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
-    return tmp_path, dirs, files, live
+    scripted = reference_backend(load("indistribution") + load("longtasks"), broken={"t001", "t002"})
+    dirs = live.live_run(plan=(Row("oracle"), Row("embodied")), out_root=tmp_path / "live",
+                         backend=scripted, load=load, progress=False, transcripts=tmp_path / "transcripts")
+    files = live.ship(tmp_path / "live", tmp_path / "transcripts")
+    return tmp_path, dirs, files, scripted
 
 
 def test_identical_requests_are_computed_once_across_sets(shipped):
-    *_, live = shipped
+    *_, scripted = shipped
     # longtasks holds the same three scenes and goals as t000-t002: their prompts were all answered
     # from the shared transcript, so the backend saw each distinct prompt once.
-    assert len(live.calls) == len(set(live.calls)) == len(TASKS)
+    assert len(scripted.calls) == len(set(scripted.calls)) == len(TASKS)
 
 
 def test_finished_runs_ship_with_their_manifests(shipped):
@@ -66,12 +68,12 @@ def test_replaying_shipped_transcripts_gives_the_same_records(shipped):
 def test_spot_check_counts_byte_identical_completions(shipped):
     root, *_ = shipped
     same = reference_backend(load("indistribution") + load("longtasks"), broken={"t001", "t002"})
-    check = reproduce.spot_check(2, live=same, transcripts=root / "transcripts",
-                                 methods=(("embodied", 0),), progress=False, load=load)
+    check = reproduce.spot_check(2, backend=same, transcripts=root / "transcripts",
+                                 plan=(Spot(Row("embodied")),), progress=False, load=load)
     assert (check["compared"], check["matched"], check["tasks"]) == (4, 4, 4)
     better = reference_backend(load("indistribution") + load("longtasks"))   # answers t001 too
-    check = reproduce.spot_check(2, live=better, transcripts=root / "transcripts",
-                                 methods=(("embodied", 0),), progress=False, load=load)
+    check = reproduce.spot_check(2, backend=better, transcripts=root / "transcripts",
+                                 plan=(Spot(Row("embodied")),), progress=False, load=load)
     assert (check["compared"], check["matched"]) == (4, 2)
     assert check["mismatches"][0]["shipped"] == "" and check["mismatches"][0]["live"]
 
@@ -79,8 +81,8 @@ def test_spot_check_counts_byte_identical_completions(shipped):
 def test_a_resumed_live_run_is_not_recomputed(shipped):
     root, *_ = shipped
     silent = reference_backend([], broken=())             # would answer "" to everything
-    reproduce.live_run(plan=(("embodied", 0),), out_root=root / "live", backend=silent, load=load,
-                       progress=False, transcripts=root / "transcripts")
+    live.live_run(plan=(Row("embodied"),), out_root=root / "live", backend=silent, load=load,
+                  progress=False, transcripts=root / "transcripts")
     assert silent.calls == []
 
 
@@ -165,13 +167,13 @@ def test_report_command_builds_the_page_from_run_dirs(shipped, tmp_path, capsys,
 
 
 def test_spot_check_compares_at_most_its_budget_per_task():
-    import llm
-    shipped, live = llm.ScriptedBackend({"a": "x", "b": "y"}), llm.ScriptedBackend({"a": "x", "b": "z"})
-    check = reproduce.SpotCheck(live, shipped, budget=1)
+    from backends import llm
+    shipped, scripted = llm.ScriptedBackend({"a": "x", "b": "y"}), llm.ScriptedBackend({"a": "x", "b": "z"})
+    check = reproduce.SpotCheck(scripted, shipped, budget=1)
     for prompts in (["a", "b"], ["b", "a"]):
         check.next_task()
         assert [check.complete(p, 8).text for p in prompts] == [{"a": "x", "b": "y"}[p] for p in prompts]
-    assert (check.compared, check.matched) == (2, 1) and live.calls == ["a", "b"]
+    assert (check.compared, check.matched) == (2, 1) and scripted.calls == ["a", "b"]
 
 
 def test_tuned_plan_lists_the_shipped_adapters_in_method_order(tmp_path):
@@ -179,19 +181,20 @@ def test_tuned_plan_lists_the_shipped_adapters_in_method_order(tmp_path):
                  "smollm2-135m-mldt.json"):
         (tmp_path / name).write_bytes(b"GGUF")
     plan = reproduce.tuned_plan("smollm2-135m", tmp_path)
-    assert [(m, d, Path(a).name) for m, d, a in plan] == [
-        ("react", 0, "smollm2-135m-react.gguf"), ("mldt-goal", 0, "smollm2-135m-mldt-goal.gguf")]
+    assert [(row.method, row.demos, Path(row.adapter).name, row.model) for row in plan] == [
+        ("react", 0, "smollm2-135m-react.gguf", "smollm2-135m"),
+        ("mldt-goal", 0, "smollm2-135m-mldt-goal.gguf", "smollm2-135m")]
     assert reproduce.tuned_plan("smollm2-135m", tmp_path / "missing") == ()
     assert sorted(reproduce.TUNED_METHODS) == sorted(kit.LLM_METHODS)     # every method may be tuned
 
 
 def test_a_fine_tuned_row_ships_in_its_own_transcript_and_replays(tmp_path):
-    live = reference_backend(load("indistribution"), broken={"t001"})
+    scripted = reference_backend(load("indistribution"), broken={"t001"})
     adapter = str(tmp_path / "smollm2-135m-embodied.gguf")
-    dirs = reproduce.live_run(plan=(("embodied", 0, adapter),), out_root=tmp_path / "live", backend=live,
-                              load=load, progress=False, transcripts=tmp_path / "transcripts")
+    dirs = live.live_run(plan=(Row("embodied", 0, adapter),), out_root=tmp_path / "live", backend=scripted,
+                         load=load, progress=False, transcripts=tmp_path / "transcripts")
     assert dirs[0].parent.name == "embodied-smollm2-135m-smollm2-135m-embodied-n0"
-    files = reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    files = live.ship(tmp_path / "live", tmp_path / "transcripts")
     manifest = json.loads(files[0].read_text())
     assert manifest["transcript"] == "smollm2-135m+smollm2-135m-embodied.jsonl.gz"
     assert manifest["settings"]["adapter"] == "smollm2-135m-embodied.gguf"
@@ -204,21 +207,21 @@ def test_a_fine_tuned_row_ships_in_its_own_transcript_and_replays(tmp_path):
 
 
 def test_a_live_run_grown_step_by_step_ships_and_replays_all_it_has(tmp_path):
-    live = reference_backend(load("indistribution"), broken={"t001"})
-    run = lambda limit: reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live,
-                                           limit=limit, load=load, progress=False,
-                                           transcripts=tmp_path / "transcripts")
+    scripted = reference_backend(load("indistribution"), broken={"t001"})
+    run = lambda limit: live.live_run(plan=(Row("embodied"),), out_root=tmp_path / "live", backend=scripted,
+                                      limit=limit, load=load, progress=False,
+                                      transcripts=tmp_path / "transcripts")
     for limit in (2, 4, 1):            # a smaller limit later keeps what the run has
         run(limit)
-        reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+        live.ship(tmp_path / "live", tmp_path / "transcripts")
     shipped = (tmp_path / "transcripts" / "embodied-smollm2-135m-n0" / "indistribution.manifest.json").read_bytes()
     run(4)                             # the same run again ships nothing new: no churn in its manifest
-    assert reproduce.ship(tmp_path / "live", tmp_path / "transcripts") == []
+    assert live.ship(tmp_path / "live", tmp_path / "transcripts") == []
     assert (tmp_path / "transcripts" / "embodied-smollm2-135m-n0" / "indistribution.manifest.json").read_bytes() == shipped
     # as on a fresh clone: a new live folder, run to a smaller limit from the shipped transcript
-    reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "fresh", backend=live, limit=1, load=load,
-                       progress=False, transcripts=tmp_path / "transcripts")
-    assert reproduce.ship(tmp_path / "fresh", tmp_path / "transcripts") == []
+    live.live_run(plan=(Row("embodied"),), out_root=tmp_path / "fresh", backend=scripted, limit=1, load=load,
+                  progress=False, transcripts=tmp_path / "transcripts")
+    assert live.ship(tmp_path / "fresh", tmp_path / "transcripts") == []
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     _, got = evaluate.load_run(replayed[0])
     assert sorted(r["task_id"] for r in got) == [t.task_id for t in TASKS[:4]]
@@ -230,14 +233,17 @@ def test_a_damaged_shipped_manifest_is_refused_with_the_remedy(shipped):
     with pytest.raises(evaluate.RunError, match="is not a run manifest .*`git checkout -- data/transcripts`"):
         reproduce.replay_shipped(root / "reproduce", root / "transcripts", progress=False, load=load)
     with pytest.raises(evaluate.RunError, match="is not a run manifest"):     # nor shipped over
-        reproduce.ship(root / "live", root / "transcripts")
+        live.ship(root / "live", root / "transcripts")
 
 
 def test_the_live_plan_picks_rows_and_methods(tmp_path):
     (tmp_path / "smollm2-135m-react.gguf").write_bytes(b"GGUF")
-    tuned = ("react", 0, str(tmp_path / "smollm2-135m-react.gguf"))
+    tuned = Row("react", 0, str(tmp_path / "smollm2-135m-react.gguf"))
     assert reproduce.live_plan("all", adapters=tmp_path) == reproduce.LIVE_PLAN + (tuned,)
-    assert reproduce.live_plan("demos", ["react", "oracle"], adapters=tmp_path) == (("oracle", 0), ("react", 3))
+    assert reproduce.live_plan("demos", ["react", "oracle"], adapters=tmp_path) == (Row("oracle"), Row("react", 3))
+    # another model's rows name it, so that they run on it and get its run names
+    rows = reproduce.live_plan("demos", ["react"], adapters=tmp_path, model="gemma3-270m")
+    assert rows == (Row("react", 3, None, "gemma3-270m"),) and rows[0].name == "react-gemma3-270m-n3"
     with pytest.raises(reproduce.RunError, match="no adapters"):       # none trained for another model yet
         reproduce.live_plan("tuned", adapters=tmp_path, model="gemma3-270m")
     assert reproduce.live_plan("tuned", ["react"], adapters=tmp_path) == (tuned,)
@@ -252,27 +258,27 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     adapters.mkdir()
     adapter = adapters / "smollm2-135m-embodied.gguf"
     adapter.write_bytes(b"GGUF first training")
-    live = reference_backend(load("indistribution"))
-    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
-    for plan, backend in (((("embodied", 0, str(adapter)),), live), ((("embodied", 0),), reference_backend(TASKS))):
-        reproduce.live_run(plan=plan, out_root=tmp_path / "live", backend=backend, load=load, progress=False,
-                           transcripts=tmp_path / "transcripts")
-    reproduce.ship(tmp_path / "live", tmp_path / "transcripts")
+    scripted = reference_backend(load("indistribution"))
+    scripted._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
+    for row, backend in ((Row("embodied", 0, str(adapter)), scripted), (Row("embodied"), reference_backend(TASKS))):
+        live.live_run(plan=(row,), out_root=tmp_path / "live", backend=backend, load=load, progress=False,
+                      transcripts=tmp_path / "transcripts")
+    live.ship(tmp_path / "live", tmp_path / "transcripts")
     before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
-    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+    assert live.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file()) == before
 
     adapter.write_bytes(b"GGUF second training")
     # another adapter's rows are not this run's business; a run another process evaluates is left alone
-    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
-                                  only=["smollm2-135m-react.gguf"]) == []
+    assert live.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
+                             only=["smollm2-135m-react.gguf"]) == []
     tuned = "embodied-smollm2-135m-smollm2-135m-embodied-n0"
     with evaluate.exclusive(tmp_path / "live" / tuned / "longtasks"):
-        assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+        assert live.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
     assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file() and p.name != ".lock") \
         == sorted(p for p in before if p.name != ".lock")
-    retired = reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
-                                     only=[adapter.name])
+    retired = live.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters,
+                                only=[adapter.name])
     assert [p.relative_to(tmp_path).as_posix() for p in retired] == [
         *(f"live/{tuned}/{dataset}" for dataset in sorted(evaluate.DATASETS)),
         f"transcripts/{tuned}/indistribution.manifest.json", f"transcripts/{tuned}/longtasks.manifest.json",
@@ -283,11 +289,11 @@ def test_retraining_an_adapter_retires_the_runs_and_transcript_it_made(tmp_path)
     replayed = reproduce.replay_shipped(tmp_path / "reproduce", tmp_path / "transcripts", progress=False, load=load)
     assert [d.parent.name for d in replayed] == ["embodied-smollm2-135m-n0"] * 2
     # the retrained adapter's run starts afresh where the old one was
-    live._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
-    reproduce.live_run(plan=(("embodied", 0, str(adapter)),), out_root=tmp_path / "live", backend=live,
-                       load=load, progress=False, transcripts=tmp_path / "transcripts")
-    assert len(reproduce.ship(tmp_path / "live", tmp_path / "transcripts")) == 2
-    assert reproduce.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
+    scripted._identity = {"kind": "scripted", "adapter": adapter.name, "adapter_sha256": kit.sha256_file(adapter)}
+    live.live_run(plan=(Row("embodied", 0, str(adapter)),), out_root=tmp_path / "live", backend=scripted,
+                  load=load, progress=False, transcripts=tmp_path / "transcripts")
+    assert len(live.ship(tmp_path / "live", tmp_path / "transcripts")) == 2
+    assert live.retire_stale(tmp_path / "live", tmp_path / "transcripts", adapters) == []
 
 
 def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_for_the_user(tmp_path, capsys):
@@ -302,7 +308,7 @@ def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_fo
     (out / "smollm2-135m+smollm2-135m-mldt.jsonl.gz").write_bytes(b"not a transcript")
     (out / "broken-run").mkdir()
     (out / "broken-run" / "indistribution.manifest.json").write_text("{")
-    assert reproduce.retire_stale(tmp_path / "live", out, adapters) == []
+    assert live.retire_stale(tmp_path / "live", out, adapters) == []
     assert sorted(p.name for p in out.rglob("*") if p.is_file()) == [
         "indistribution.manifest.json", "smollm2-135m+smollm2-135m-mldt.jsonl.gz",
         "smollm2-135m+smollm2-135m-react.jsonl.gz"]
@@ -311,54 +317,55 @@ def test_a_store_with_a_current_adapter_in_it_stays_and_a_corrupt_one_is_left_fo
 
 
 def test_a_chained_live_run_can_skip_the_report(monkeypatch, capsys):
-    calls, plan = [], (("react", 3), ("react", 0, "adapters/smollm2-135m-react.gguf"))
-    monkeypatch.setattr(reproduce, "retire_stale", lambda only: calls.append(("retire", only)) or [])
-    monkeypatch.setattr(reproduce, "live_run",
-                        lambda plan, model, limit, parallel, datasets: calls.append(
-                            ("live", plan, model, limit, parallel, datasets)) or [])
-    monkeypatch.setattr(reproduce, "ship", lambda: calls.append("ship") or [])
+    calls, plan = [], (Row("react", 3), Row("react", 0, "adapters/smollm2-135m-react.gguf"))
+    monkeypatch.setattr(live, "retire_stale", lambda live_root, out_root, adapters, only: calls.append(
+        ("retire", live_root, out_root, adapters, only)) or [])
+    monkeypatch.setattr(live, "live_run", lambda plan, transcripts, limit, parallel, datasets, shard: calls.append(
+        ("live", plan, transcripts, limit, parallel, datasets, shard)) or [])
+    monkeypatch.setattr(live, "ship", lambda live_root, out_root: calls.append(("ship", live_root, out_root)) or [])
     monkeypatch.setattr(reproduce, "live_plan", lambda rows, methods, model: plan)
     import report
     monkeypatch.setattr(report, "build_report", lambda *a, **k: pytest.fail("the report was rebuilt"))
     assert reproduce.main(["--live", "--ship", "--no-report", "--methods", "react", "--limit", "2",
                            "--parallel", "3"]) == 0
     # only the adapters of the rows it runs are checked for a retraining
-    assert calls == [("retire", ["adapters/smollm2-135m-react.gguf"]),
-                     ("live", plan, "smollm2-135m", 2, 3, list(reproduce.DATASETS)), "ship"]
+    shipped = reproduce.TRANSCRIPTS_DIR
+    assert calls == [("retire", live.LIVE_DIR, shipped, reproduce.ADAPTERS_DIR, ["adapters/smollm2-135m-react.gguf"]),
+                     ("live", plan, shipped, 2, 3, list(reproduce.DATASETS), None), ("ship", live.LIVE_DIR, shipped)]
     assert "report not rebuilt" in capsys.readouterr().out
     assert reproduce.main(["--no-report"]) == 2
     assert "--no-report goes with --live" in capsys.readouterr().err
     # --datasets picks sets, in the plan's order whatever the order given
     assert reproduce.main(["--live", "--no-report", "--datasets", "longtasks", "novelscenes"]) == 0
-    assert calls[-1][-1] == ["novelscenes", "longtasks"]
+    assert calls[-1][-2] == ["novelscenes", "longtasks"]
     assert reproduce.main(["--datasets", "longtasks"]) == 2
     assert "--datasets goes with --live" in capsys.readouterr().err
 
 
 def test_two_live_runs_of_one_row_on_other_sets_share_its_store_and_ship_as_one(tmp_path):
-    live = reference_backend(load("indistribution") + load("longtasks"), broken={"t001"})
-    run = lambda datasets: reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live,
-                                              load=load, progress=False, transcripts=tmp_path / "transcripts",
-                                              datasets=datasets)
+    scripted = reference_backend(load("indistribution") + load("longtasks"), broken={"t001"})
+    run = lambda datasets: live.live_run(plan=(Row("embodied"),), out_root=tmp_path / "live", backend=scripted,
+                                         load=load, progress=False, transcripts=tmp_path / "transcripts",
+                                         datasets=datasets)
     assert [d.name for d in run(["longtasks"])] == ["longtasks"]
     assert not (tmp_path / "live" / "embodied-smollm2-135m-n0" / "indistribution").exists()
     run(["indistribution"])
-    made = len(live.calls)
+    made = len(scripted.calls)
     run(reproduce.DATASETS)            # the whole row afterwards: every call is answered from the store
-    assert len(live.calls) == made == len(set(live.calls))
-    shipped = sorted(p.name for p in reproduce.ship(tmp_path / "live", tmp_path / "transcripts"))
+    assert len(scripted.calls) == made == len(set(scripted.calls))
+    shipped = sorted(p.name for p in live.ship(tmp_path / "live", tmp_path / "transcripts"))
     assert shipped == ["indistribution.manifest.json", "longtasks.manifest.json"]
 
 
 def test_a_live_rerun_runs_one_shard_of_each_row_into_its_own_directory(tmp_path):
     """`make reproduce LIVE=1 SHARD=I/N`: shard 2 of 2 of each row, in `<run>-shard2of2/`, never shipped
     as a finished row."""
-    live = reference_backend(load("indistribution"))
-    dirs = reproduce.live_run(plan=(("embodied", 0),), out_root=tmp_path / "live", backend=live, load=load,
-                              progress=False, transcripts=tmp_path / "transcripts", datasets=("indistribution",),
-                              shard=(2, 2))
+    scripted = reference_backend(load("indistribution"))
+    dirs = live.live_run(plan=(Row("embodied"),), out_root=tmp_path / "live", backend=scripted, load=load,
+                         progress=False, transcripts=tmp_path / "transcripts", datasets=("indistribution",),
+                         shard=(2, 2))
     assert [d.parent.name for d in dirs] == ["embodied-smollm2-135m-n0-shard2of2"]
     manifest, records = evaluate.load_run(dirs[0])
     assert manifest["settings"]["shard"] == "2/2"
     assert [r["task_id"] for r in records] == [t.task_id for t in load("indistribution")][1::2]
-    assert reproduce.ship(tmp_path / "live", tmp_path / "transcripts") == []
+    assert live.ship(tmp_path / "live", tmp_path / "transcripts") == []

@@ -17,8 +17,8 @@ import pytest
 import cli
 import datagen
 import evaluate
-import llm
-import transcripts
+from backends import llm
+from backends import transcripts
 import mldt
 from conftest import SETTINGS, TASKS
 

@@ -249,7 +249,7 @@ def test_every_llm_method_of_the_kit_has_an_output_format():
 @pytest.mark.parametrize("method", list(grade.OUTPUT_FORMATS))
 def test_submitted_outputs_give_the_planners_plan(tasks, method):
     import mldt
-    from llm import ScriptedBackend
+    from backends.llm import ScriptedBackend
     for task in tasks:
         calls = mldt.reference_outputs(task, method)
         marker = grade.OUTPUT_FORMATS[method] == "goal" and "# key object location:" or "# task:"
@@ -336,7 +336,7 @@ def test_a_student_planner_plugin_is_graded_like_a_built_in(tasks, tmp_path):
 
 def test_the_documented_example_plugin_plans_like_embodied(tasks):
     import mldt
-    from llm import ScriptedBackend
+    from backends.llm import ScriptedBackend
     planner = plugins.load_planner(f"{FIXTURES / 'example_planner.py'}:MyPlanner")
     for task in tasks:
         answers = {prompt: answer for _, prompt, answer in mldt.reference_outputs(task, "embodied")}

@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import grammar  # noqa: E402
+from backends import grammar  # noqa: E402
 from conftest import needs_model  # noqa: E402
 
 FIXTURE = ROOT / "tests" / "fixtures" / "virtualhome" / "TrimmedTestScene1_file1003_2.json"

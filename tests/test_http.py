@@ -1,4 +1,4 @@
-"""Tests of llm_http.py: a real llama_cpp.server on 127.0.0.1 gives the local backend's completions byte
+"""Tests of remote.py: a real llama_cpp.server on 127.0.0.1 gives the local backend's completions byte
 for byte with default settings (three methods, the runaway stop and `until` included), closing a stream
 frees the server, and a small stub server plays the error paths a real server cannot produce on demand."""
 from __future__ import annotations
@@ -22,11 +22,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import backends  # noqa: E402
 import evaluate  # noqa: E402
 import fetch  # noqa: E402
-import llm  # noqa: E402
-import llm_http  # noqa: E402
+from backends import llm  # noqa: E402
+from backends import remote  # noqa: E402
 import mldt  # noqa: E402
-import runaway  # noqa: E402
-import shards  # noqa: E402
+from backends import runaway  # noqa: E402
+import runs  # noqa: E402
 from conftest import MODEL, SETTINGS, TASKS  # noqa: E402
 
 LINE = "grab plate(id:1) in cabinet(id:2)\n"           # eight of them: SmolLM2 goes on repeating it
@@ -135,9 +135,9 @@ def test_the_identity_holds_the_served_model_and_every_value_sent(server_url, tm
     sent = {k: ident[k] for k in ("temperature", "top_k", "top_p", "min_p", "repeat_penalty", "penalty_last_n", "seed")}
     assert sent == {"temperature": 0.0, "top_k": 40, "top_p": 0.95, "min_p": 0.05, "repeat_penalty": 1.0,
                     "penalty_last_n": -1, "seed": 0}
-    assert evaluate.run_name("mldt", ident["model"], None, 3, False, "mldt", http=True) == \
+    assert runs.run_name("mldt", ident["model"], None, 3, False, "mldt", http=True) == \
         "mldt-SmolLM2-135M-Instruct.Q4_1-n3-http"
-    assert [evaluate.safe_name(i) for i in ("org/name", "models/X.gguf", "../a b:c")] == ["org_name", "models_X", "_a_b_c"]
+    assert [runs.safe_name(i) for i in ("org/name", "models/X.gguf", "../a b:c")] == ["org_name", "models_X", "_a_b_c"]
 
 
 def test_parallel_requests_and_shards_over_http_give_the_sequential_records(server_url, tmp_path):
@@ -146,9 +146,9 @@ def test_parallel_requests_and_shards_over_http_give_the_sequential_records(serv
     planner = mldt.make_planner("embodied", max_tokens=12)
     whole = evaluate.run(TASKS[:4], planner, remote, tmp_path / "whole", SETTINGS, progress=False)
     for part in (1, 2):
-        evaluate.run(evaluate.shard_tasks(TASKS[:4], (part, 2)), planner, remote, tmp_path / f"part{part}",
+        evaluate.run(runs.shard_tasks(TASKS[:4], (part, 2)), planner, remote, tmp_path / f"part{part}",
                      {**SETTINGS, "shard": f"{part}/2"}, progress=False, parallel=3)
-    merged = shards.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
+    merged = runs.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
     assert [evaluate.comparable(r) for r in merged] == \
         [evaluate.comparable(r) for r in sorted(whole, key=lambda r: r["task_id"])]
     assert all(r["outputs"] and r["outputs"][0]["tokens_out"] > 0 for r in merged)
@@ -198,7 +198,8 @@ class _Stub(http.server.BaseHTTPRequestHandler):
 @pytest.fixture()
 def stub():
     server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), _Stub)
-    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    # shutdown() waits for the loop's next poll: half a second per test at the default interval
+    thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
     thread.start()
     _Stub.script, _Stub.seen = [], []
     try:
@@ -220,7 +221,7 @@ OK = _events("wa", "lk", usage={"prompt_tokens": 3, "completion_tokens": 1})
 
 
 def _stub_backend(url, **settings):
-    backend = llm_http.HTTPBackend(url, model="m", backoff=0.001, **settings)
+    backend = remote.HTTPBackend(url, model="m", backoff=0.001, **settings)
     backend.sleep = lambda seconds: None
     return backend
 

@@ -1,5 +1,7 @@
 """The kit's modules import one another in one direction: no circle, and no kit import hidden inside a
-function (those are for heavy optional dependencies: torch, llama_cpp, gguf)."""
+function (those are for heavy optional dependencies: torch, llama_cpp, gguf). No module uses another
+module's private names (the files of one package share theirs), the root holds at most 25 modules and
+packages, and every module has a docstring."""
 from __future__ import annotations
 
 import ast
@@ -7,23 +9,40 @@ import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-MODULES = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["py-modules"])
+SETUP = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+PACKAGES = set(SETUP["packages"])
+# every module of the kit by its dotted name: the root modules, each package and the files in it
+FILES = {m: ROOT / f"{m}.py" for m in SETUP["py-modules"]}
+FILES.update({p: ROOT / p / "__init__.py" for p in PACKAGES})
+FILES.update({f"{p}.{f.stem}": f for p in PACKAGES for f in (ROOT / p).glob("*.py") if f.stem != "__init__"})
+MODULES = set(FILES)
+
+
+def imported(node: ast.AST) -> list[str]:
+    """The kit modules an import statement names (a package's file where it names one)."""
+    if isinstance(node, ast.Import):
+        names = [alias.name for alias in node.names]
+    elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+        names = [f"{node.module}.{alias.name}" for alias in node.names] + [node.module]
+    else:
+        return []
+    found = []
+    for name in names:
+        while name and name not in MODULES:
+            name = name.rpartition(".")[0]
+        if name and name not in found:
+            found.append(name)
+    if isinstance(node, ast.ImportFrom) and len(found) > 1 and node.module in found:
+        found.remove(node.module)           # `from backends import llm` imports backends.llm (and the package)
+    return found
 
 
 def kit_imports(module: str) -> list[tuple[str, int, bool]]:
     """(imported kit module, line, at the top level) for every import statement of `module`."""
-    tree = ast.parse((ROOT / f"{module}.py").read_text(encoding="utf-8"))
+    tree = ast.parse(FILES[module].read_text(encoding="utf-8"))
     top = {id(node) for node in tree.body}
-    found = []
-    for node in ast.walk(tree):
-        if isinstance(node, ast.Import):
-            names = [alias.name.split(".")[0] for alias in node.names]
-        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-            names = [node.module.split(".")[0]]
-        else:
-            continue
-        found += [(name, node.lineno, id(node) in top) for name in names if name in MODULES and name != module]
-    return found
+    return [(name, node.lineno, id(node) in top) for node in ast.walk(tree) for name in imported(node)
+            if name != module and not module.startswith(name + ".")]
 
 
 def cycle(graph: dict[str, set[str]]) -> list[str] | None:
@@ -49,8 +68,9 @@ def cycle(graph: dict[str, set[str]]) -> list[str] | None:
 
 
 def test_every_module_of_pyproject_exists():
-    assert MODULES and all((ROOT / f"{m}.py").is_file() for m in MODULES)
-    assert {p.stem for p in ROOT.glob("*.py")} == MODULES      # a new module must be listed to be installed
+    assert all(path.is_file() for path in FILES.values())
+    assert {p.stem for p in ROOT.glob("*.py")} == set(SETUP["py-modules"])   # a new module must be listed
+    assert {p.parent.name for p in ROOT.glob("*/__init__.py")} == PACKAGES
 
 
 def test_the_kit_imports_in_one_direction():
@@ -66,3 +86,167 @@ def test_no_kit_import_inside_a_function():
 def test_the_cycle_finder_finds_a_circle():
     assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert cycle({"a": {"b"}, "b": set()}) is None
+
+
+# --- private names stay inside their module (or their package) ---
+
+def is_private(name: str) -> bool:
+    return len(name) > 1 and name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def package_of(module: str, packages: set[str]) -> str | None:
+    return module.split(".")[0] if "." in module or module in packages else None
+
+
+def display(module: str, packages: set[str]) -> str:
+    return f"{module}/__init__.py" if module in packages else module.replace(".", "/") + ".py"
+
+
+def class_fields(tree: ast.AST) -> set[str]:
+    """The private names the classes of a module define: methods, class attributes, `__slots__`
+    and the `self._x` / `cls._x` attributes their methods set."""
+    fields = set()
+    for cls in (n for n in ast.walk(tree) if isinstance(n, ast.ClassDef)):
+        for item in cls.body:
+            if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)):
+                fields.add(item.name)
+            targets = item.targets if isinstance(item, ast.Assign) else [getattr(item, "target", None)]
+            for target in targets:
+                for name in ast.walk(target) if target else ():
+                    if isinstance(name, ast.Name):
+                        fields.add(name.id)
+            if isinstance(item, ast.Assign) and any(getattr(t, "id", "") == "__slots__" for t in item.targets):
+                fields.update(c.value for c in ast.walk(item.value) if isinstance(c, ast.Constant))
+        for node in ast.walk(cls):
+            if (isinstance(node, ast.Attribute) and isinstance(node.ctx, ast.Store)
+                    and isinstance(node.value, ast.Name) and node.value.id in ("self", "cls")):
+                fields.add(node.attr)
+            elif (isinstance(node, ast.Call) and len(node.args) >= 2 and isinstance(node.args[1], ast.Constant)
+                  and getattr(node.func, "attr", getattr(node.func, "id", "")) in ("setattr", "__setattr__")):
+                fields.add(node.args[1].value)
+    return {f for f in fields if isinstance(f, str) and is_private(f)}
+
+
+def module_aliases(tree: ast.AST, modules: set[str]) -> dict[str, str]:
+    """Local name -> the kit module it is bound to by an import statement."""
+    aliases = {}
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.asname and alias.name in modules:
+                    aliases[alias.asname] = alias.name
+                elif not alias.asname and alias.name.split(".")[0] in modules:
+                    aliases[alias.name.split(".")[0]] = alias.name.split(".")[0]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            for alias in node.names:
+                if f"{node.module}.{alias.name}" in modules:
+                    aliases[alias.asname or alias.name] = f"{node.module}.{alias.name}"
+    return aliases
+
+
+def module_of(node: ast.AST, aliases: dict[str, str], modules: set[str]) -> str | None:
+    """The kit module an expression names (`sim`, `backends.llm`), else None."""
+    if isinstance(node, ast.Name):
+        return aliases.get(node.id)
+    if isinstance(node, ast.Attribute) and (outer := module_of(node.value, aliases, modules)):
+        return f"{outer}.{node.attr}" if f"{outer}.{node.attr}" in modules else None
+    return None
+
+
+def crossings(sources: dict[str, str], packages: set[str]) -> list[str]:
+    """Every use of another module's private name in `sources` (dotted module -> its text), as
+    `user.py:LINE uses owner._name`; the files of one package may share theirs."""
+    modules = set(sources)
+    trees = {m: ast.parse(text) for m, text in sources.items()}
+    fields = {m: class_fields(tree) for m, tree in trees.items()}
+
+    def shares(user, owner):
+        package = package_of(user, packages)
+        return user == owner or package is not None and package == package_of(owner, packages)
+
+    found = []
+    for user, tree in sorted(trees.items()):
+        aliases = module_aliases(tree, modules)
+        own = set().union(*(fields[m] for m in modules if shares(user, m)))
+        where = display(user, packages)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module in modules:
+                found += [(where, node.lineno, f"{node.module}.{a.name}") for a in node.names
+                          if is_private(a.name) and not shares(user, node.module)]
+            if not isinstance(node, ast.Attribute) or not is_private(node.attr):
+                continue
+            if owner := module_of(node.value, aliases, modules):
+                if not shares(user, owner):
+                    found.append((where, node.lineno, f"{owner}.{node.attr}"))
+                continue
+            if isinstance(node.value, ast.Name) and node.value.id in ("self", "cls") or node.attr in own:
+                continue
+            owners = [m for m in sorted(fields) if node.attr in fields[m] and not shares(user, m)]
+            if owners:
+                found.append((where, node.lineno, f"{owners[0]}.{node.attr}"))
+    return [f"{where}:{line} uses {name}" for where, line, name in sorted(set(found))]
+
+
+def test_no_module_uses_another_modules_private_names():
+    sources = {m: path.read_text(encoding="utf-8") for m, path in FILES.items()}
+    found = crossings(sources, PACKAGES)
+    assert found == [], "private names used across modules:\n" + "\n".join(found)
+
+
+OWNER = """
+_LIMIT = 3
+def _helper(): pass
+class Box:
+    __slots__ = ("_slot", "_items")
+    _kind = 1
+    def __init__(self):
+        self._items = []
+    def _peek(self):
+        return self._items, self.__class__
+"""
+USER = """
+import owner
+import pkg.a as pa
+from owner import _LIMIT, Box
+def f(box, other):
+    owner._helper()
+    box._items.append(box._peek())
+    box.__class__, other._mine, box._slot
+    return Box._kind, pa._shared
+class Mine:
+    def __init__(self):
+        self._mine = 1
+"""
+IN_PACKAGE = """
+from pkg.a import _shared
+from pkg import a
+import owner
+def g(x):
+    return a._shared, x._peek(), owner._LIMIT
+"""
+
+
+def test_the_private_name_finder_finds_each_kind_of_crossing():
+    sources = {"owner": OWNER, "user": USER, "pkg": "", "pkg.b": IN_PACKAGE,
+               "pkg.a": "_shared = 1\nclass A:\n    def _peek(self): pass\n"}
+    assert crossings(sources, {"pkg"}) == [
+        "pkg/b.py:6 uses owner._LIMIT",          # a package's file shares its package's names, no one else's
+        "user.py:4 uses owner._LIMIT",           # from M import _x
+        "user.py:6 uses owner._helper",          # M._x
+        "user.py:7 uses owner._items",           # a field another module's class sets
+        "user.py:7 uses owner._peek",            # its private method
+        "user.py:8 uses owner._slot",            # a __slots__ entry
+        "user.py:9 uses owner._kind",            # a class attribute
+        "user.py:9 uses pkg.a._shared",          # a package's file from outside the package
+    ]                                            # not: dunders, self._x, a field the module defines itself
+
+
+def test_the_root_stays_small():
+    entries = sorted(SETUP["py-modules"]) + sorted(PACKAGES)
+    assert len(entries) <= 25, f"{len(entries)} modules and packages at the root: {', '.join(entries)}"
+
+
+def test_every_module_has_a_docstring():
+    missing = [display(m, PACKAGES) for m, path in sorted(FILES.items())
+               if not ast.get_docstring(ast.parse(path.read_text(encoding="utf-8")))]
+    assert missing == []

@@ -4,6 +4,7 @@ are in test_http.py."""
 from __future__ import annotations
 
 import gzip
+import hashlib
 import json
 import signal
 import subprocess
@@ -22,8 +23,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import backends  # noqa: E402
 import fetch  # noqa: E402
 import gguf_lora  # noqa: E402
-import llm  # noqa: E402
-import transcripts  # noqa: E402
+import kit  # noqa: E402
+from backends import batched, llm, remote  # noqa: E402
+from backends import transcripts  # noqa: E402
 from conftest import MODEL, needs_model  # noqa: E402
 
 N_CTX = 2048
@@ -54,6 +56,14 @@ def test_key_changes_with_every_part_and_is_stable():
                 (ident, "p", 9, ("\n",), None), (ident, "p", 8, (), None), (ident, "p", 8, ("\n",), "root ::= \"a\"")]
     keys = {llm.transcript_key(*v) for v in variants}
     assert len(keys) == len(variants) and base not in keys
+
+
+def test_a_key_hashes_the_request_as_kit_canonical_json_writes_it():
+    request = '{"grammar":null,"identity":{"kind":"x","note":"é"},"max_tokens":8,"prompt":"p","stop":["\\n"]}'
+    assert kit.canonical_json({"prompt": "p", "identity": {"note": "é", "kind": "x"}, "max_tokens": 8,
+                               "stop": ["\n"], "grammar": None}) == request
+    assert llm.transcript_key({"kind": "x", "note": "é"}, "p", 8, ("\n",)) == \
+        hashlib.sha256(request.encode("utf-8")).hexdigest() == kit.sha256_json(json.loads(request))
 
 
 def test_scripted_backend_answers_records_and_cuts_at_stop():
@@ -207,7 +217,7 @@ def test_a_killed_writer_leaves_a_readable_file(tmp_path):
     path = tmp_path / "t.jsonl.gz"
     writer = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(ROOT)!r})
-        import llm, transcripts
+        from backends import llm, transcripts
         store = transcripts.TranscriptStore({str(path)!r})
         backend = transcripts.RecordingBackend(llm.ScriptedBackend(lambda p: p * 200), store)
         i = 0
@@ -243,6 +253,28 @@ def test_open_backend_rejects_unknown_specs_and_settings():
         backends.open_backend("no-such-model")
     with pytest.raises(llm.LLMError, match="does not take colour"):
         backends.open_backend("http://127.0.0.1:9/v1", model="m", colour="red")
+
+
+@pytest.mark.parametrize("name, value, allowed", [
+    ("penalty_last_n", 0, "an integer of at least -1 other than 0"),
+    ("repeat_penalty", 0.001, "a number from 0.01 to 100"),
+    ("n_ctx", 8, "an integer from 16 to 131072"),
+    ("temperature", -1, "a number from 0 to 100"),
+    ("prefix_cache", True, "an integer from 0 to 1048576"),
+])
+def test_a_setting_is_refused_alike_by_open_backend_and_by_the_backend_itself(name, value, allowed):
+    """One table of ranges (llm.SETTINGS): a constructor called directly refuses what --set refuses."""
+    message = f"setting {name}={json.dumps(value)} is not allowed: {name} takes {allowed}"
+    ways = [(lambda: backends.open_backend(fetch.DEFAULT_MODEL, **{name: value}), message),
+            (lambda: llm.LlamaBackend(**{name: value}), message),
+            (lambda: batched.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, **{name: value}), message)]
+    if name in ("penalty_last_n", "repeat_penalty", "temperature"):      # null is its default there
+        ways.append((lambda: remote.HTTPBackend("http://127.0.0.1:9/v1", model="m", **{name: value}),
+                     message + " (or null for the default)"))
+    for way, expected in ways:
+        with pytest.raises(llm.LLMError) as refused:
+            way()
+        assert str(refused.value) == expected
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -303,7 +335,7 @@ def test_repeat_penalty_covers_the_prompt_like_hugging_face(backend):
 
 @needs_model
 def test_grammar_constrains_and_a_bad_grammar_is_an_error_not_a_crash(backend):
-    import grammar
+    from backends import grammar
     text = grammar.action_grammar([("fridge", 140), ("milk", 401)], verbs=["walk", "grab"])
     out = backend.complete(PROMPT, 24, grammar=text)
     lines = [line.strip() for line in out.text.splitlines() if line.strip()]

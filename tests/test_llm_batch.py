@@ -1,4 +1,4 @@
-"""Batched decoding (llm_batch.py) and parallel runs (evaluate.run with parallel=K): a real llama.cpp
+"""Batched decoding (batched.py) and parallel runs (evaluate.run with parallel=K): a real llama.cpp
 batch of several shipped prompts gives byte for byte what one call at a time gives, and a run of K
 tasks at once writes the sequential run's records in the sequential run's order (replayed from a
 shipped transcript, and live on a few tasks with the real model)."""
@@ -13,9 +13,12 @@ import backends
 import cli
 import datagen
 import evaluate
+import runs
 import fetch
-import llm
-import transcripts
+import live
+from backends import batched as batching
+from backends import llm
+from backends import transcripts
 import reproduce
 from conftest import needs_model
 
@@ -56,8 +59,7 @@ def fields(c: llm.Completion) -> tuple:
 def batched():
     if fetch.verify(fetch.MODELS[fetch.DEFAULT_MODEL]) is not None:
         pytest.skip("default model missing: run `make model`")
-    import llm_batch
-    backend = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=3)
+    backend = batching.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=3)
     yield backend
     backend.close()
 
@@ -74,15 +76,14 @@ def shipped_calls() -> list[dict]:
 @pytest.mark.e2e
 @needs_model
 def test_a_batch_of_shipped_prompts_is_byte_identical_to_one_call_at_a_time(batched, shipped_calls):
-    import llm_batch
-    assert llm_batch.IDENTICAL and batched.identity() == batched.sequential.identity()
+    assert batching.IDENTICAL and batched.identity() == batched.sequential.identity()
     calls = [(c["prompt"], 64, c["stop"]) for c in shipped_calls]
     # an `until` cut and an early cap too, so that sequences end in each of the ways LlamaBackend's do
     first_line = llm.Until("first-line", lambda text: True)
     calls += [(shipped_calls[0]["prompt"], 64, [], first_line), (shipped_calls[1]["prompt"], 5, [])]
     before = batched._scheduler.steps
     together = in_threads(batched.complete, calls)          # 8 calls in 3 slots: freed slots are refilled
-    alone = [llm._ask(batched.sequential, *call[:3], grammar=None, until=call[3] if len(call) > 3 else None)
+    alone = [llm.ask(batched.sequential, *call[:3], grammar=None, until=call[3] if len(call) > 3 else None)
              for call in calls]
     assert [fields(c) for c in together] == [fields(c) for c in alone]
     assert together[6].finish_reason == "decided" and together[7].finish_reason == "length"
@@ -105,8 +106,7 @@ def test_grammar_calls_fall_back_to_sequential_decoding(batched, shipped_calls):
 @needs_model
 @needs_adapter
 def test_adapter_calls_are_decoded_one_at_a_time(shipped_calls):
-    import llm_batch
-    backend = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, adapter=str(ADAPTER))
+    backend = batching.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, adapter=str(ADAPTER))
     assert backend._scheduler is None and backend.identity() == backend.sequential.identity()
     calls = [(c["prompt"], c["max_tokens"], c["stop"]) for c in shipped_calls[:2]]
     assert [c.text for c in in_threads(backend.complete, calls)] == [c["text"] for c in shipped_calls[:2]]
@@ -120,7 +120,7 @@ def test_parallel_replay_writes_the_sequential_records_in_the_same_order(tmp_pat
     tasks = datagen.load_tasks("novelscenes")[:10]
 
     def replay(run_dir, parallel):
-        return evaluate.evaluate_dataset(
+        return runs.evaluate_dataset(
             "novelscenes", "mldt", reproduce.replay_backend(transcript, manifest["backend"]), run_dir,
             model=manifest["settings"]["model"], adapter=manifest["settings"]["adapter"], progress=False,
             load=lambda _: tasks, stop_when_decided=True, parallel=parallel, limit=len(tasks),
@@ -200,8 +200,8 @@ def test_a_live_parallel_run_matches_the_sequential_run(tmp_path):
     records, store = {}, tmp_path / "t.jsonl.gz"
     for parallel in (1, 3):
         backend = evaluate.open_model("mldt", None, parallel=parallel)
-        live = reproduce.recording_backend(backend, store) if parallel > 1 else backend
-        records[parallel] = evaluate.run(tasks, planner, live, tmp_path / str(parallel), settings,
+        recorder = live.recording_backend(backend, store) if parallel > 1 else backend
+        records[parallel] = evaluate.run(tasks, planner, recorder, tmp_path / str(parallel), settings,
                                          progress=False, parallel=parallel)
         if parallel > 1:
             assert type(backend).__name__ == "BatchedLlamaBackend" and backend._scheduler.steps > 0

@@ -1,4 +1,4 @@
-"""Prefix reuse beyond consecutive calls (llm_prefix.py, the `prefix_cache=MB` setting): with the real
+"""Prefix reuse beyond consecutive calls (prefixes.py, the `prefix_cache=MB` setting): with the real
 model, prompts sharing a long prefix asked in non-consecutive order give with saved states restored
 what they give without, byte for byte (so the identity stays the same); the MB budget bounds what
 is kept; a sliding-window model keeps only states that fit its window; the batched decoder leaves
@@ -14,8 +14,8 @@ import pytest
 
 import backends
 import fetch
-import llm
-import llm_prefix
+from backends import llm
+from backends import prefixes
 from conftest import needs_model
 
 DEMOS = "".join(f"# task: grab cup(id:{i}) in kitchen(id:{i + 50})\ndef task():\nwalk('kitchen(id:{i + 50})')\n"
@@ -43,7 +43,7 @@ def answers(backend, calls=CALLS, prefilled: list | None = None) -> list[tuple]:
     try:
         for prompt, until in calls:
             start = len(evals)
-            out.append(fields(llm._ask(backend, prompt, 24, ("# task:",), None, until)))
+            out.append(fields(llm.ask(backend, prompt, 24, ("# task:",), None, until)))
             if prefilled is not None:
                 prefilled.append(evals[start])
     finally:
@@ -75,7 +75,7 @@ def test_restored_prefixes_give_the_same_completions_and_identity(off, plain):
     header = len(on.tokenize(HEADER))
     assert prefill[:2] == plain_prefill[:2] and all(p < 20 for p in (prefill[2], prefill[4]))
     assert plain_prefill[2] > header and plain_prefill[4] > header
-    assert (on.identity() == off.identity()) == llm_prefix.IDENTICAL
+    assert (on.identity() == off.identity()) == prefixes.IDENTICAL
 
 
 @needs_model
@@ -137,8 +137,8 @@ def test_a_sliding_window_model_restores_only_states_that_fit_its_window():
 
 @needs_model
 def test_batched_calls_leave_the_saved_states_alone(off):
-    import llm_batch
-    batched = llm_batch.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, threads=1, prefix_cache=64)
+    from backends import batched
+    batched = batched.BatchedLlamaBackend(fetch.DEFAULT_MODEL, slots=2, threads=1, prefix_cache=64)
     try:
         expected = answers(off, [CALLS[1], CALLS[3]])     # leaves cells in the Llama the saved states are of
         out: list = [None, None]
@@ -165,5 +165,5 @@ def test_batched_calls_leave_the_saved_states_alone(off):
 def test_bad_prefix_cache_settings_are_messages(spec, value, fragment):
     with pytest.raises(llm.LLMError, match=fragment):
         backends.open_backend(spec, prefix_cache=value)
-    with pytest.raises(llm.LLMError, match="prefix_cache=-5: use a whole number of MB"):
+    with pytest.raises(llm.LLMError, match="prefix_cache=-5 is not allowed: prefix_cache takes an integer from 0"):
         llm.LlamaBackend(prefix_cache=-5)

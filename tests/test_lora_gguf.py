@@ -8,8 +8,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import lora_gguf
-import tune
+from tuning import lora_gguf
+from tuning import tune
 from gguf_lora import small_state, write_gguf
 
 gguf = pytest.importorskip("gguf")

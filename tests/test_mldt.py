@@ -1,4 +1,4 @@
-"""The planners (mldt.py) and demo pools (demos.py): end-to-end agreement of rendering, parsing and
+"""The planners (mldt.py) and demo pools (prompts.py): end-to-end agreement of rendering, parsing and
 execution (a scripted backend answering every prompt with its reference answer reaches 100 % SR and
 Exe), the paper's call structure per method, demo retrieval and pool files, and robustness to
 whatever a model writes."""
@@ -10,8 +10,7 @@ import json
 import pytest
 
 import datagen
-import demos as D
-import llm
+from backends import llm
 import mldt
 import oracle
 import prompts as P
@@ -129,6 +128,7 @@ def test_reference_answers_reach_the_goal_on_a_handmade_task(method):
     assert result.plan == oracle.oracle_plan(_two_target_task().scene, _two_target_task().goal)
 
 
+@pytest.mark.e2e       # all 400 test tasks; the fast tier runs the first 3 of each set (with demos, below)
 @pytest.mark.parametrize("dataset", datagen.DATASETS)
 def test_reference_answers_reach_100_percent_on_every_test_set(dataset):
     failures = []
@@ -142,13 +142,13 @@ def test_reference_answers_reach_100_percent_on_every_test_set(dataset):
     assert failures == []
 
 
-def test_reference_answers_with_three_demos_reach_the_goal(tmp_path):
-    train = datagen.load_tasks("train", "train")[:60]
+def test_reference_answers_with_three_demos_reach_the_goal(tmp_path, train_tasks, test_sets):
+    train = train_tasks[:60]
     pools = mldt.build_demo_pools(train)
     for name, entries in pools.items():
-        D.write_pool(D.pool_path(name, tmp_path), entries)
+        P.write_pool(P.pool_path(name, tmp_path), entries)
     for dataset in datagen.DATASETS:
-        for task in datagen.load_tasks(dataset)[:3]:
+        for task in test_sets[dataset][:3]:
             for method in LLM_METHODS:
                 references = mldt.reference_outputs(task, method)
                 backend = llm.ScriptedBackend(_answer_by_body(references))
@@ -296,7 +296,7 @@ def test_grammar_option_passes_a_scene_grammar_to_the_backend():
             return super().complete(prompt, max_tokens, stop, grammar)
     references = mldt.reference_outputs(task, "mldt")
     result = mldt.make_planner("mldt", grammar=True).plan(task, Recorder({p: a for _, p, a in references}))
-    import grammar
+    from backends import grammar
     objects = mldt.scene_objects(task.scene)
     assert ("cutleryfork", 332) in objects and ("kitchen", 50) in objects
     assert all(name != "character" for name, _ in objects)
@@ -315,7 +315,7 @@ def test_grammar_option_passes_a_scene_grammar_to_the_backend():
 
 
 def test_retrieval_ranks_by_score_then_match_then_content_descending():
-    pool = D.DemoPool("action", [
+    pool = P.DemoPool("action", [
         {"match": "put something on kitchentable", "content": "b"},
         {"match": "put something on kitchentable", "content": "a"},
         {"match": "put something on kitchentable", "content": "b"},            # duplicate
@@ -326,16 +326,16 @@ def test_retrieval_ranks_by_score_then_match_then_content_descending():
     assert pool.top("switch on stove", 1) == ["d"]
     assert pool.top("switch on stove", 0) == [] and len(pool.top("x", 10)) == 4
     # equal scores: the larger match string wins (descending order, as the paper's sort)
-    tie = D.DemoPool("task", [{"match": "ab", "content": "1"}, {"match": "ac", "content": "2"}])
+    tie = P.DemoPool("task", [{"match": "ab", "content": "1"}, {"match": "ac", "content": "2"}])
     assert tie.top("a", 2) == ["2", "1"]
 
 
 def test_action_level_demos_are_retrieved_with_the_masked_subtask(tmp_path):
-    D.write_pool(D.pool_path("action", tmp_path), [
+    P.write_pool(P.pool_path("action", tmp_path), [
         {"match": "grab something in fridge", "content": "# task: grab milk(id:1) in fridge(id:2)\ndef task():\nA"},
         {"match": "put something on sink", "content": "# task: put plate(id:3) on sink(id:4)\ndef task():\nB"},
         {"match": "switch on stove", "content": "# task: switch on stove(id:5)\ndef task():\nC"}])
-    D.write_pool(D.pool_path("task", tmp_path), [{"match": "on_plate_kitchentable: 1", "content": "T"}])
+    P.write_pool(P.pool_path("task", tmp_path), [{"match": "on_plate_kitchentable: 1", "content": "T"}])
     task = _task([(332, "plate", 149)], {"on_plate_123": 1})
     prompts_seen = []
     references = mldt.reference_outputs(task, "mldt")
@@ -350,39 +350,39 @@ def test_action_level_demos_are_retrieved_with_the_masked_subtask(tmp_path):
 
 
 def test_pools_load_lazily_and_a_missing_one_is_named(tmp_path):
-    D.write_pool(D.pool_path("task", tmp_path), [{"match": "m", "content": "T"}])
-    D.write_pool(D.pool_path("action", tmp_path), [{"match": "m", "content": "A"}])
+    P.write_pool(P.pool_path("task", tmp_path), [{"match": "m", "content": "T"}])
+    P.write_pool(P.pool_path("action", tmp_path), [{"match": "m", "content": "A"}])
     task = _two_target_task()
     references = mldt.reference_outputs(task, "mldt")
     backend = llm.ScriptedBackend(_answer_by_body(references))
     assert mldt.make_planner("mldt", demos=3, demo_dir=tmp_path).plan(task, backend).plan
     mldt.make_planner("react", demo_dir=tmp_path).plan(task, backend)            # demos=0: no pool read
-    with pytest.raises(D.DemoPoolError, match=r"react\.jsonl\.gz is missing.*mldt demos"):
+    with pytest.raises(P.DemoPoolError, match=r"react\.jsonl\.gz is missing.*mldt demos"):
         mldt.make_planner("react", demos=3, demo_dir=tmp_path).plan(task, backend)
     settings = mldt.make_planner("mldt", demos=3, demo_dir=tmp_path).settings()
     assert set(settings["demo_retrieval"]["pools"]) == {"task", "action"}
 
 
 def test_a_damaged_pool_is_a_clear_error(tmp_path):
-    path = D.pool_path("action", tmp_path)
+    path = P.pool_path("action", tmp_path)
     path.write_bytes(b"not gzip")
-    with pytest.raises(D.DemoPoolError, match="unreadable"):
-        D.load_pool("action", tmp_path)
+    with pytest.raises(P.DemoPoolError, match="unreadable"):
+        P.load_pool("action", tmp_path)
 
 
 def test_pools_are_deterministic_deduplicated_and_written_atomically(tmp_path):
     tasks = [_two_target_task(), _task([(340, "plate", 262), (335, "plate", 132)], {"on_plate_143": 2}, "t-1")]
     pools = mldt.build_demo_pools(tasks + tasks)
-    assert set(pools) == set(D.POOLS)
+    assert set(pools) == set(P.POOLS)
     assert pools == mldt.build_demo_pools(tasks)                         # duplicates merged
     assert len(pools["embodied"]) == len(pools["react"]) == len(pools["task-action"]) == 2
     assert len(pools["task"]) == len(pools["goal-action"]) == 3           # 2 + 1 subgoals
     for name, entries in pools.items():
         assert entries == sorted(entries, key=lambda e: (e["match"], e["content"]))
-    path = D.write_pool(tmp_path / "action.jsonl.gz", pools["action"])
+    path = P.write_pool(tmp_path / "action.jsonl.gz", pools["action"])
     first = path.read_bytes()
-    D.write_pool(path, list(reversed(pools["action"])))
-    assert path.read_bytes() == first == D.encode_pool(pools["action"])
+    P.write_pool(path, list(reversed(pools["action"])))
+    assert path.read_bytes() == first == P.encode_pool(pools["action"])
     assert [p.name for p in tmp_path.iterdir()] == ["action.jsonl.gz"]   # no temp file left
     lines = gzip.decompress(first).decode().splitlines()
     assert [json.loads(line) for line in lines] == pools["action"]
@@ -393,24 +393,25 @@ def test_pools_are_deterministic_deduplicated_and_written_atomically(tmp_path):
     assert embodied["content"].startswith("# key object location: ") and "(id:" not in embodied["match"]
 
 
-def test_shipped_pools_are_what_the_training_split_renders():
+@pytest.mark.e2e       # the whole split; the fast tier checks a sample of it (tests/test_shipped.py)
+def test_shipped_pools_are_what_the_training_split_renders(train_tasks):
     """data/demos/ is byte for byte what `mldt demos` builds from the training split today, so a
     change of rendering or of the training data that leaves the pools stale is caught."""
-    pools = mldt.build_demo_pools(datagen.load_tasks("train", "train"))
-    stale = [name for name in D.POOLS if D.pool_path(name).read_bytes() != D.encode_pool(pools[name])]
+    pools = mldt.build_demo_pools(train_tasks)
+    stale = [name for name in P.POOLS if P.pool_path(name).read_bytes() != P.encode_pool(pools[name])]
     assert stale == [], f"stale demo pools {stale}: rebuild them with `mldt demos`"
 
 
-def test_demos_command_writes_every_pool(tmp_path):
+def test_demos_command_writes_every_pool(tmp_path, train_tasks):
     import argparse
     parser = argparse.ArgumentParser()
     mldt.register(parser.add_subparsers())
     args = parser.parse_args(["demos", "--out", str(tmp_path), "--limit", "3"])
     assert args.run(args) == 0
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{n}.jsonl.gz" for n in D.POOLS)
-    pools = mldt.build_demo_pools(datagen.load_tasks("train", "train")[:3])
-    for name in D.POOLS:
-        assert D.pool_path(name, tmp_path).read_bytes() == D.encode_pool(pools[name])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(f"{n}.jsonl.gz" for n in P.POOLS)
+    pools = mldt.build_demo_pools(train_tasks[:3])
+    for name in P.POOLS:
+        assert P.pool_path(name, tmp_path).read_bytes() == P.encode_pool(pools[name])
 
 
 def test_a_training_task_the_oracle_cannot_plan_is_named():
@@ -451,10 +452,10 @@ OUTCOME = ("executable", "success", "steps_run", "failed_step", "error_type", "m
 
 @pytest.mark.parametrize("rules", ["mldt", "vh"])
 @pytest.mark.parametrize("method", LLM_METHODS)
-def test_stopping_when_decided_keeps_every_score_and_saves_calls(method, rules):
+def test_stopping_when_decided_keeps_every_score_and_saves_calls(method, rules, test_sets):
     full_calls = cut_calls = full_tokens = cut_tokens = decided = 0
     for dataset in datagen.DATASETS:
-        for index, task in enumerate(datagen.load_tasks(dataset)[:6]):
+        for index, task in enumerate(test_sets[dataset][:6]):
             for seed in range(3):
                 backend = _perturbed_backend(task, method, seed * 1000 + index)
                 full = mldt.make_planner(method).plan(task, backend)

@@ -10,10 +10,10 @@ import os
 import pytest
 
 import datagen
-import demos as D
 import fetch
 import backends
 import mldt
+import prompts
 import sim
 
 pytestmark = pytest.mark.e2e
@@ -25,7 +25,7 @@ LLM_METHODS = [m for m in mldt.METHODS if m != "oracle"]
 
 def _ready():
     model = fetch.MODELS[fetch.DEFAULT_MODEL].path
-    return model.is_file() and all(D.pool_path(name).is_file() for name in D.POOLS) and all(
+    return model.is_file() and all(prompts.pool_path(name).is_file() for name in prompts.POOLS) and all(
         (datagen.DATA_DIR / "tasks" / f"{name}.jsonl").is_file() for name in datagen.DATASETS)
 
 

@@ -222,6 +222,15 @@ def test_truncation_cuts_at_the_first_marker():
     assert P.truncate("x", P.GOAL_MARKER) == ("x", False)
 
 
+def test_read_answer_takes_the_text_after_the_prompt_strips_it_cuts_it_and_parses_it():
+    prompt = P.action_prompt("grab a(id:1) in b(id:2)")
+    text = f"junk\n{prompt}  walk('b(id:2)')\nhello\n# task: grab c(id:3) in d(id:4)\nwalk('d(id:4)')\n\n"
+    read = P.read_answer(text, P.ACTION_MARKER, P.parse_actions, prompt)
+    assert read == (["[walk] <b> (2)"], ["hello"], "# task: grab c(id:3) in d(id:4)\nwalk('d(id:4)')")
+    assert P.read_answer("  grab x in y\n# x\n", P.GOAL_MARKER, P.parse_subtasks) == (["grab x in y"], ["# x"], "")
+    assert P.read_answer(prompt, P.ACTION_MARKER).parsed == []          # a bare copy of the prompt is nothing
+
+
 def test_after_prompt_keeps_the_text_after_the_last_copy_as_the_papers_split_does():
     prompt = P.action_prompt("grab a(id:1) in b(id:2)")
     text = f"walk('x(id:9)')\n{prompt}walk('y(id:8)')\n{prompt}walk('b(id:2)')"

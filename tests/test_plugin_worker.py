@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 
 import cli
-import eval_cli
+import runs
 import evaluate
-import llm
+from backends import llm
 import mldt
 import plugins
 from conftest import SETTINGS, TASKS, needs_model, reference_backend
@@ -56,6 +56,16 @@ def write(tmp_path: Path, text: str, name: str = "student.py") -> Path:
 
 def records(run_dir: Path) -> dict[str, dict]:
     return {r["task_id"]: r for r in map(json.loads, (run_dir / "records.jsonl").read_text().splitlines())}
+
+
+def workers_left(group: int, grace: float = 5.0) -> list[str]:
+    """The processes still in process group `group` once they have had `grace` seconds to exit."""
+    deadline = time.monotonic() + grace
+    while True:
+        left = subprocess.run(["pgrep", "-g", str(group)], capture_output=True, text=True).stdout.split()
+        if not left or time.monotonic() > deadline:
+            return left
+        time.sleep(0.05)
 
 
 @pytest.mark.parametrize("parallel", ["1", "2"])
@@ -156,7 +166,7 @@ def test_a_plugin_past_its_time_limit_makes_no_more_calls(tmp_path):
         class Late:
             name = "late"
             def plan(self, task, backend):
-                time.sleep(3)
+                time.sleep(2)
                 backend.complete("too late", 8)
                 return PlanResult(plan=[])
         ''')
@@ -164,7 +174,7 @@ def test_a_plugin_past_its_time_limit_makes_no_more_calls(tmp_path):
     planner = plugins.PluginPlanner(f"{plugin}:Late", timeout=1)
     try:
         out = evaluate.run(TASKS[:1], planner, backend, tmp_path / "run", SETTINGS, progress=False)
-        time.sleep(3)
+        time.sleep(2)                                       # a second past the moment of its late call
     finally:
         planner.close()
     assert out[0]["error_type"] == "timeout" and backend.calls == []
@@ -180,7 +190,7 @@ def test_what_a_plugin_does_to_its_copy_of_the_task_cannot_change_its_score(tmp_
             def plan(self, task, backend):
                 sim.execute = lambda *a, **k: None            # its own process's executor, not the parent's
                 for node in task.scene.node_ids():             # 'satisfy' the goal in its copy
-                    task.scene._states[node] = frozenset({"CLOSED", "ON"})
+                    task.scene.node_states[node] = frozenset({"CLOSED", "ON"})
                 task.goal.clear()
                 return PlanResult(plan=[])
         ''')
@@ -231,9 +241,9 @@ def test_a_plugin_without_a_model_opens_none_and_says_so(tmp_path, monkeypatch, 
     def no_model(*args, **kwargs):
         raise AssertionError("a plugin with uses_model = False opened a model")
 
-    monkeypatch.setattr(eval_cli, "open_model", no_model)
+    monkeypatch.setattr(runs, "open_model", no_model)
     monkeypatch.setattr(evaluate, "RUNS_DIR", tmp_path / "runs")
-    monkeypatch.setattr(eval_cli, "RUNS_DIR", tmp_path / "runs")
+    monkeypatch.setattr(runs, "RUNS_DIR", tmp_path / "runs")
     assert cli.main(["eval", "--dataset", "indistribution", "--planner",
                      f"{ROOT / 'examples' / 'rule_planner.py'}:RulePlanner", "--limit", "3"]) == 0
     (run_dir,) = [p.parent for p in (tmp_path / "runs").rglob("manifest.json")]
@@ -258,15 +268,15 @@ def test_task_timeout_is_for_plugins_only(capsys):
 
 
 @pytest.mark.parametrize("parallel", ["1", "2"])
-def test_ctrl_c_stops_a_plugin_run_cleanly_and_leaves_no_worker(tmp_path, parallel):
+def test_ctrl_c_stops_a_plugin_run_cleanly_and_leaves_no_worker(tmp_path, monkeypatch, parallel):
     plugin = write(tmp_path, '''
-        import time
+        import os, time
         from mldt import PlanResult
         class Slow:
             name = "slow"
             uses_model = False
             def plan(self, task, backend):
-                time.sleep(0.4)
+                time.sleep(float(os.environ.get("SLOW_PLAN_SECONDS", "0.4")))
                 return PlanResult(plan=[])
         ''')
     run_dir = tmp_path / "run"
@@ -282,9 +292,8 @@ def test_ctrl_c_stops_a_plugin_run_cleanly_and_leaves_no_worker(tmp_path, parall
     assert child.returncode == 130 and "interrupted" in out and "Traceback" not in out
     kept = records(run_dir)
     assert 1 <= len(kept) < 12
-    time.sleep(0.5)
-    left = subprocess.run(["pgrep", "-g", str(child.pid)], capture_output=True, text=True).stdout.split()
-    assert left == []
+    assert workers_left(child.pid) == []
+    monkeypatch.setenv("SLOW_PLAN_SECONDS", "0")          # the same plugin file, quick to finish the run
     assert cli.main(["eval", "--dataset", "indistribution", "--planner", f"{plugin}:Slow", "--limit", "12",
                      "--run", str(run_dir)]) == 0            # and it resumes where it stopped
     assert len(records(run_dir)) == 12
@@ -297,7 +306,7 @@ def test_the_documented_example_plugin_answers_through_the_real_model_as_in_proc
     spec = f"{ROOT / 'tests' / 'fixtures' / 'grade' / 'example_planner.py'}:MyPlanner"
 
     def run(planner, name):
-        return evaluate.evaluate_dataset("indistribution", "plugin-my-planner", evaluate.open_model("plugin", None),
+        return runs.evaluate_dataset("indistribution", "plugin-my-planner", evaluate.open_model("plugin", None),
                                          tmp_path / name, limit=2, planner=planner, order=False, progress=False)
 
     planner = plugins.PluginPlanner(spec, timeout=600)

@@ -3,21 +3,25 @@ is re-cut for another (llm.Until.earlier, transcripts.derive), never replayed as
 runs record the rule options they score with."""
 from __future__ import annotations
 
+import hashlib
+
 import pytest
 
 import cli
 import datagen
 import evaluate
-import llm
+import kit
+import runs
+from backends import compat, llm
 import mldt
 import oracle
 import reproduce
 import rules
-import runaway
+from backends import runaway
 import sim
-import transcripts
+from backends import transcripts
 from conftest import transcript_store
-from runaway import MIN_SPAN
+from backends.runaway import MIN_SPAN
 
 IDENTITY = {"kind": "llama.cpp", "model": "m.gguf", "n_ctx": 64}
 LINES = "a\nb\nc\nd\n"
@@ -87,8 +91,22 @@ TASK = datagen.load_tasks("indistribution")[0]
 def _until_names(options):
     planner = mldt.make_planner("embodied", stop_when_decided="mldt", decided_options=options)
     _, until = planner._decider(TASK)
-    made = until("embodied", "# x", lambda text: ([], []), [])
+    made = until("embodied", "prompt", "# x", lambda text: ([], []), [])
     return made.name, made.earlier
+
+
+def test_decided_names_hash_the_json_form_the_shipped_stores_were_recorded_with():
+    value = {"plan": ["[walk] <kitchen> (1)"], "goal": {"on_plate_é": 1}}
+    legacy = '{"goal": {"on_plate_\\u00e9": 1}, "plan": ["[walk] <kitchen> (1)"]}'
+    assert compat.legacy_sha256_json(value) == hashlib.sha256(legacy.encode()).hexdigest() != kit.sha256_json(value)
+    keys = compat.DecidedKeys("mldt", ["b"], ["a", "b"], {"closed_1": 1}, {"nodes": []})
+    until = keys.until("react", ["x"], lambda text: True)
+    fields = {"rules": "mldt", "level": "react", "goal": {"closed_1": 1}, "plan": ["x"],
+              "graph": compat.legacy_sha256_json({"nodes": []})}
+    assert until.name == compat.legacy_sha256_json({"check": "decided-v2", "options": ["b"], **fields})
+    assert until.earlier == tuple(compat.legacy_sha256_json(named) for named in (
+        {"check": "decided-v1", **fields}, *({"check": "decided-v2", "options": other, **fields}
+                                             for other in ([], ["a"], ["a", "b"]))))
 
 
 def test_the_decided_check_is_named_by_its_rule_options_and_names_every_other_option_set():
@@ -158,7 +176,7 @@ def test_a_run_records_its_rule_options_and_a_manifest_without_them_replays_unde
     unity = evaluate.run_task(TASK, Fixed(), None)
     assert (legacy["rule_options"], legacy["executable"]) == (sorted(sim.LEGACY_OPTIONS["mldt"]), False)
     assert (unity["rule_options"], unity["success"]) == (sorted(sim.OPTIONS), True)
-    evaluate.evaluate_dataset("indistribution", "oracle", None, tmp_path / "run", limit=1, progress=False)
+    runs.evaluate_dataset("indistribution", "oracle", None, tmp_path / "run", limit=1, progress=False)
     manifest, _ = evaluate.load_run(tmp_path / "run")
     assert manifest["settings"]["rule_options"] == sorted(rules.DEFAULT_OPTIONS["mldt"])
 

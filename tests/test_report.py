@@ -1,5 +1,5 @@
-"""report.py: tables (Markdown + CSV), hand-written SVG figures, a self-contained report.html that a
-real headless Chromium renders (not blank)."""
+"""report.py and its rendering (pages.py): tables (Markdown + CSV), hand-written SVG figures, a
+self-contained report.html that a real headless Chromium renders (not blank), the README's table."""
 from __future__ import annotations
 
 import csv
@@ -13,8 +13,8 @@ import xml.etree.ElementTree as ET
 import pytest
 
 import evaluate
-import metrics
 import mldt
+import pages
 import report
 import sim
 from conftest import SETTINGS, chromium, png_pixels, reference_backend, tiny_task
@@ -56,6 +56,13 @@ def test_every_table_is_written_as_markdown_and_csv(built):
         rows = list(csv.reader(io.StringIO((out / f"{name}.csv").read_text())))
         assert md.count("\n") == len(rows) + 1, name        # header, rule, one line per row
         assert all(len(r) == len(rows[0]) for r in rows), name
+
+
+def test_the_readme_table_is_written_beside_the_tables(built):
+    out, _, _ = built
+    assert (out / "readme_table.md").read_text().splitlines()[2:] == [
+        "| - | Oracle | no model (the upper bound) | 8 | 100.00 | 100.00 |",
+        "| scripted | Embodied | N=3 demos, no tuning | 8 | 50.00 | 100.00 |"]
 
 
 def test_table2_pools_our_runs_and_quotes_the_papers(built):
@@ -183,7 +190,7 @@ def test_a_row_scored_under_older_rule_options_says_so_in_its_label():
     assert report.config_label(manifest) == "m, N=3, without unity"            # no rule_options: legacy
     manifest["settings"]["rule_options"] = sorted(sim.DEFAULT_OPTIONS["mldt"])
     assert report.config_label(manifest) == "m, N=3"
-    assert report.variant("m, +a, N=0, without unity") == ("-ft without unity", ["m", "+a"])
+    assert pages.variant("m, +a, N=0, without unity") == ("-ft without unity", ["m", "+a"])
 
 
 def test_legends_name_each_row_shortly_and_distinctly(shipped_like):
@@ -222,11 +229,11 @@ def test_one_colour_per_method_and_a_shade_per_row(shipped_like):
 def test_each_method_of_the_kit_has_a_row_place_a_name_and_a_colour_of_its_own():
     import kit
     assert report.METHOD_ORDER[0] == "oracle" and set(report.METHOD_ORDER) == set(kit.METHODS)
-    assert list(report.METHOD_STYLES) == list(report.METHOD_ORDER)
-    colours = [colour for _, colour in report.METHOD_STYLES.values()]
+    assert list(pages.METHOD_STYLES) == list(report.METHOD_ORDER)
+    colours = [colour for _, colour in pages.METHOD_STYLES.values()]
     assert len(set(colours)) == len(colours)
     assert set(kit.DATASET_NAMES) == set(kit.DATASETS)
-    assert report.method_label("my-plugin") == "my-plugin" and report.method_label("react") == "ReAct"
+    assert pages.method_label("my-plugin") == "my-plugin" and pages.method_label("react") == "ReAct"
 
 
 def test_figure7_is_lines_over_the_bins_with_each_bins_task_count(shipped_like):
@@ -249,12 +256,12 @@ def test_rows_that_would_read_alike_add_what_tells_them_apart():
             ("mldt", f"{m}, +smollm2-135m-mldt, N=0, adapter aaaaaaaa"),
             ("mldt", f"{m}, +smollm2-135m-mldt, N=0, adapter bbbbbbbb"),
             ("embodied", f"{m}, +smollm2-135m-embodied, N=3, grammar"), ("oracle", "no model")]
-    names = [report.series_name(k, report.short_labels(keys)) for k in keys]
+    names = [pages.series_name(k, pages.short_labels([report.row_names(k) for k in keys])) for k in keys]
     s = "SmolLM2 135M"                  # the registry's name of m; q is a file the registry does not know
     assert names == [f"MLDT N=3 ({s})", f"MLDT N=3 ({q})", f"ReAct N=3 ({s})", f"MLDT-ft ({s}, adapter aaaaaaaa)",
                      f"MLDT-ft ({s}, adapter bbbbbbbb)", f"Embodied-ft N=3 grammar ({s})", "Oracle"]
     alone = [k for k in keys if q not in k[1]]                  # one model: its name goes without saying
-    names = [report.series_name(k, report.short_labels(alone)) for k in alone]
+    names = [pages.series_name(k, pages.short_labels([report.row_names(k) for k in alone])) for k in alone]
     assert names == ["MLDT N=3", "ReAct N=3", "MLDT-ft (adapter aaaaaaaa)", "MLDT-ft (adapter bbbbbbbb)",
                      "Embodied-ft N=3 grammar", "Oracle"]
 
@@ -370,7 +377,7 @@ def test_two_adapters_of_one_file_name_get_rows_of_their_own(tmp_path):
                       "scripted, +smollm2-135m-embodied, N=0, adapter bbbbbbbb"]
     rows = [cells[("embodied", label)]["indistribution"]["records"] for label in labels]
     assert [len(r) for r in rows] == [3, 3]
-    assert [metrics.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
+    assert [report.metrics(r)["success"] for r in rows] == [2, 3]      # each row holds its own run
     alone = report.gather(dirs[:1], tiny_set)
     assert list(alone) == [("embodied", "scripted, +smollm2-135m-embodied, N=0")]
     (dirs[1] / "manifest.json").write_text((dirs[1] / "manifest.json").read_text().replace("b" * 64, ""))
@@ -404,7 +411,7 @@ def test_a_users_run_gets_its_own_labelled_row_beside_the_shipped_one(tmp_path):
     rows = {label: cell["indistribution"] for (_, label), cell in cells.items()}
     assert [len(c["records"]) for c in rows.values()] == [3, 3, 3]
     assert rows["m, N=0, kind llama.cpp, repeat_penalty 1.0"]["dir"] == dirs[0]
-    assert metrics.metrics(rows["m, N=0, kind openai-http, repeat_penalty 1.0"]["records"])["success"] == 2
+    assert report.metrics(rows["m, N=0, kind openai-http, repeat_penalty 1.0"]["records"])["success"] == 2
     assert list(report.gather(dirs[:1], tiny_set)) == [("embodied", "m, N=0")]      # alone, a row keeps its plain label
 
 

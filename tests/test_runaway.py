@@ -12,11 +12,11 @@ from hypothesis import given, settings, strategies as st
 
 import fetch
 import backends
-import llm
-import transcripts
-import runaway
+from backends import llm
+from backends import transcripts
+from backends import runaway
 from conftest import needs_model, transcript_store
-from runaway import MIN_SPAN, loop_end
+from backends.runaway import MIN_SPAN, loop_end
 
 LINE = "grab plate(id:1) in cabinet(id:2)\n"          # 34 characters
 
@@ -180,11 +180,11 @@ def test_a_v2_replay_answers_from_what_v1_recorded(tmp_path):
 
 @needs_model
 def test_the_batched_backend_stops_a_loop_where_one_call_at_a_time_does(pair):
-    import llm_batch
+    from backends import batched
     on, _ = pair
     prompts = [LINE * 8, "# the goal\n" + "put one plate in cabinet(id:57), " * 3]
     alone = [on.complete(p, 300, stop=("\n\n",)) for p in prompts]
-    batched = llm_batch.BatchedLlamaBackend("smollm2-135m", slots=2, n_ctx=2048)
+    batched = batched.BatchedLlamaBackend("smollm2-135m", slots=2, n_ctx=2048)
     try:
         with ThreadPoolExecutor(2) as pool:
             together = list(pool.map(lambda p: batched.complete(p, 300, stop=("\n\n",)), prompts))
@@ -195,10 +195,9 @@ def test_the_batched_backend_stops_a_loop_where_one_call_at_a_time_does(pair):
     assert all(c.finish_reason == "loop" and c.tokens_out < 300 for c in together)
 
 
-@needs_model
 @pytest.mark.parametrize("value", [0, "", ["loop-v1"], "loop-v9"])
 def test_a_backend_refuses_a_loop_stop_it_does_not_know(value):
-    with pytest.raises(llm.LLMError, match="give true, false or a runaway rule"):
+    with pytest.raises(llm.LLMError, match="loop_stop takes true, false or a runaway rule"):
         llm.LlamaBackend("smollm2-135m", loop_stop=value)
 
 

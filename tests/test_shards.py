@@ -8,7 +8,7 @@ import pytest
 import cli
 import evaluate
 import reproduce
-import shards
+import runs
 
 ROW, DATASET, LIMIT = "mldt-smollm2-135m-smollm2-135m-mldt-n0", "indistribution", 10
 
@@ -23,7 +23,7 @@ def shipped():
 def _run(shipped, run_dir, shard=None):
     manifest, transcript = shipped
     settings = manifest["settings"]
-    return evaluate.evaluate_dataset(
+    return runs.evaluate_dataset(
         DATASET, settings["method"], reproduce.replay_backend(transcript, manifest["backend"]), run_dir,
         demos=settings.get("demos", 0), limit=LIMIT, model=settings.get("model"), adapter=settings.get("adapter"),
         progress=False, stop_when_decided=True, shard=shard, rule_options=evaluate.run_rules(settings)[1])
@@ -37,7 +37,7 @@ def test_the_shards_split_the_tasks_and_merge_into_one_run(shipped, tmp_path):
     assert ids[0] == sorted(r["task_id"] for r in whole)[0::3]
     assert json.loads((tmp_path / "part2" / "manifest.json").read_text())["settings"]["shard"] == "2/3"
 
-    merged = shards.merge(tmp_path / "merged", [tmp_path / f"part{i}" for i in (3, 1, 2)])
+    merged = runs.merge(tmp_path / "merged", [tmp_path / f"part{i}" for i in (3, 1, 2)])
     assert [evaluate.comparable(r) for r in merged] == \
         [evaluate.comparable(r) for r in sorted(whole, key=lambda r: r["task_id"])]
     before = (tmp_path / "merged" / "records.jsonl").read_bytes()
@@ -74,15 +74,15 @@ def test_the_stores_of_two_shards_merge_into_one_that_replays_the_merged_run(tmp
     """Two machines each run a shard and record into their own store; `mldt merge` joins the run
     directories and `mldt transcripts merge` the stores, and the merged store replays the merged run."""
     import mldt
-    import transcripts
+    from backends import transcripts
     from conftest import SETTINGS, TASKS, reference_backend
     planner = mldt.make_planner("embodied")
     for part in (1, 2):
         store = transcripts.TranscriptStore(tmp_path / f"machine{part}.jsonl.gz")
         recorder = transcripts.RecordingBackend(reference_backend(TASKS, broken={"t003"}), store)
-        evaluate.run(evaluate.shard_tasks(TASKS, (part, 2)), planner, recorder, tmp_path / f"part{part}",
+        evaluate.run(runs.shard_tasks(TASKS, (part, 2)), planner, recorder, tmp_path / f"part{part}",
                      {**SETTINGS, "shard": f"{part}/2"}, progress=False)
-    merged = shards.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
+    merged = runs.merge(tmp_path / "merged", [tmp_path / "part1", tmp_path / "part2"])
     out = tmp_path / "all.jsonl.gz"
     assert cli.main(["transcripts", "merge", str(out), str(tmp_path / "machine1.jsonl.gz"),
                      str(tmp_path / "machine2.jsonl.gz")]) == 0

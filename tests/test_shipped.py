@@ -3,6 +3,8 @@ every shipped run replays from its transcript with no completion missing, and th
 and fine-tuned runs name the adapter files that are in `adapters/`."""
 from __future__ import annotations
 
+import functools
+import gzip
 import json
 
 import pytest
@@ -10,15 +12,19 @@ import pytest
 import datagen
 import evaluate
 import fetch
-import llm
-import lora_gguf
+import mldt
+import prompts
+from backends import llm
+from tuning import lora_gguf
+import live
 import reproduce
 
 FIRST = 3          # tasks replayed per shipped run: every run ships at least its first 25
 
 
-def first_tasks(dataset: str) -> list:
-    return datagen.load_tasks(dataset)[:FIRST]
+@functools.lru_cache(maxsize=None)          # once per set, not once per shipped run (a tenth of a second each)
+def first_tasks(dataset: str) -> tuple:
+    return tuple(datagen.load_tasks(dataset)[:FIRST])
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +46,18 @@ def test_every_shipped_run_replays_from_its_transcript(replayed):
         assert name.split("-" + settings["model"])[0] == settings["method"], name
 
 
-AWAITING_ROWS: set[str] = set()
+def test_the_shipped_pools_hold_every_demo_a_sample_of_the_training_split_renders(train_tasks):
+    """A rendering change that leaves data/demos/ stale, caught on every 40th training task (the
+    whole split, byte for byte: tests/test_mldt.py, e2e)."""
+    built = mldt.build_demo_pools(train_tasks[::40])
+    for name in prompts.POOLS:
+        lines = gzip.decompress(prompts.pool_path(name).read_bytes()).decode("utf-8").splitlines()
+        shipped = {(e["match"], e["content"]) for e in map(json.loads, lines)}
+        missing = [e["match"] for e in built[name] if (e["match"], e["content"]) not in shipped]
+        assert built[name] and missing == [], f"stale demo pool {name} ({missing[:3]}): rebuild it with `mldt demos`"
+
+
+AWAITING_ROWS: set[str] = {"gemma3-270m-react.gguf"}
 
 
 def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
@@ -80,5 +97,5 @@ def test_a_shipped_adapter_of_a_model_under_its_own_terms_carries_their_notice_a
 def test_a_live_run_keeps_the_runaway_rule_of_the_rows_it_grows():
     """The N=3 rows of the default model were run under loop-v1: growing them keeps it, so that a
     row never mixes two rules; a store no shipped row names gets its model's rule."""
-    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "smollm2-135m.jsonl.gz") == "loop-v1"
-    assert reproduce.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "no-such-model.jsonl.gz") is True
+    assert live.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "smollm2-135m.jsonl.gz") == "loop-v1"
+    assert live.store_loop_rule(reproduce.TRANSCRIPTS_DIR, "no-such-model.jsonl.gz") is True

@@ -116,14 +116,15 @@ def test_defect_11_nothing_on_or_in_itself():
         assert sim.execute(SCENE, plan, rules="vh").executable          # VirtualHome lets it through
 
 
-def test_with_unity_as_the_default_the_reference_answers_and_oracle_plans_still_succeed(monkeypatch):
+def test_with_unity_as_the_default_the_reference_answers_and_oracle_plans_still_succeed(monkeypatch, train_tasks,
+                                                                                          test_sets):
     """What the flip of DEFAULT_OPTIONS["mldt"] must keep: the demos (rendered from the reference
     answers of the training split) and the reference answers of the test sets reach their goals with
     the same calls, and the oracle's plans are the same plans."""
-    import llm
+    from backends import llm
     import mldt
-    tasks = datagen.load_tasks("train", "train")[:10] + [
-        t for d in datagen.DATASETS for t in datagen.load_tasks(d)[:10]]
+    tasks = list(train_tasks[:10]) + [
+        t for d in datagen.DATASETS for t in test_sets[d][:10]]
     before = {t.task_id: oracle.oracle_plan(t.scene, t.goal) for t in tasks}
     monkeypatch.setitem(sim.DEFAULT_OPTIONS, "mldt", UNITY)
     for task in tasks:

@@ -5,13 +5,13 @@ import re
 from pathlib import Path
 
 import cli
-import eval_cli
+import runs
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_the_rule_based_example_scores_what_the_students_page_says_without_a_model(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr(eval_cli, "open_model", None)          # calling it would fail: no model is opened
+    monkeypatch.setattr(runs, "open_model", None)          # calling it would fail: no model is opened
     assert cli.main(["eval", "--dataset", "all", "--planner", f"{ROOT / 'examples' / 'rule_planner.py'}:RulePlanner",
                      "--run", str(tmp_path / "run")]) == 0
     out = capsys.readouterr().out

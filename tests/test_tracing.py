@@ -42,6 +42,17 @@ def tuned_plans() -> list[tuple[sim.Task, list[str]]]:
     return reproduce.shipped_plans(TUNED_MLDT)
 
 
+@pytest.fixture(scope="module")
+def first_tuned_plans() -> list[tuple[sim.Task, list[str]]]:
+    """The same row's plans of the first 15 tasks of each set, replayed the same way."""
+    plans = []
+    for shipped in reproduce.shipped_runs():
+        if shipped.name == TUNED_MLDT:
+            planner, backend = reproduce.manifest_planner(shipped.manifest), reproduce.shipped_backend(shipped)
+            plans += [(task, planner.plan(task, backend).plan) for task in datagen.load_tasks(shipped.dataset)[:15]]
+    return plans
+
+
 def outcome(execution: sim.Execution) -> tuple:
     return (execution.executable, execution.success, execution.steps_run, execution.failed_step,
             execution.error_type, execution.message, execution.detail, execution.goal_status,
@@ -49,10 +60,24 @@ def outcome(execution: sim.Execution) -> tuple:
 
 
 @pytest.mark.parametrize("rule_set", sim.RULE_SETS)
+def test_observing_the_executor_changes_nothing_on_the_first_plans_of_a_shipped_row(first_tuned_plans, rule_set):
+    assert len(first_tuned_plans) == 4 * 15
+    failed, succeeded = observed_alike(first_tuned_plans, rule_set)
+    assert failed > 15 and succeeded > 3            # both outcomes are compared, several times
+
+
+@pytest.mark.e2e
+@pytest.mark.parametrize("rule_set", sim.RULE_SETS)
 def test_observing_the_executor_changes_nothing_on_the_400_plans_of_a_shipped_row(tuned_plans, rule_set):
     assert len(tuned_plans) == 400
+    failed, succeeded = observed_alike(tuned_plans, rule_set)
+    assert failed > 100 and succeeded > 20          # both outcomes are compared, many times
+
+
+def observed_alike(plans, rule_set) -> tuple[int, int]:
+    """Trace each plan and assert it runs as the plain executor runs it; (failed, succeeded) plans."""
     failed = succeeded = 0
-    for task, plan in tuned_plans:
+    for task, plan in plans:
         plain = sim.execute(task.scene, plan, task.goal, rules=rule_set)
         execution, recorder = tracing.trace_plan(task, plan, rule_set)
         assert outcome(execution) == outcome(plain), task.task_id
@@ -62,7 +87,7 @@ def test_observing_the_executor_changes_nothing_on_the_400_plans_of_a_shipped_ro
             assert recorder.steps[-1].error == (plain.error_type, plain.message)
         failed += plain.failed_step is not None
         succeeded += plain.success
-    assert failed > 100 and succeeded > 20          # both outcomes are compared, many times
+    return failed, succeeded
 
 
 def test_each_step_shows_room_hands_surroundings_goals_and_changes():

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import checkpoints
-import corpus
-import tune
+from tuning import checkpoints
+from tuning import corpus
+from tuning import tune
 from gguf_lora import small_state
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -21,8 +21,7 @@ ROOT = Path(__file__).resolve().parent.parent
 # ----------------------------------------------------------------------------- rotary permutation
 
 def test_rope_permutation_interleaves_each_heads_halves():
-    import lora_gguf
-
+    from tuning import lora_gguf
     n_head, head_dim, rank = 3, 8, 2
     rows = np.arange(n_head * head_dim * rank, dtype=np.float32).reshape(n_head * head_dim, rank)
     out = lora_gguf.permute_rows_for_rope(rows, n_head)
@@ -36,7 +35,7 @@ def test_rope_permutation_interleaves_each_heads_halves():
 
 def test_rope_permutation_is_undone_by_the_transformers_gguf_loader():
     pytest.importorskip("transformers")
-    import lora_gguf
+    from tuning import lora_gguf
     from transformers.modeling_gguf_pytorch_utils import LlamaTensorProcessor
 
     rows = np.random.default_rng(0).standard_normal((192, 5)).astype(np.float32)
@@ -46,8 +45,7 @@ def test_rope_permutation_is_undone_by_the_transformers_gguf_loader():
 
 
 def test_rope_permutation_rejects_rows_that_are_not_heads_of_pairs():
-    import lora_gguf
-
+    from tuning import lora_gguf
     with pytest.raises(lora_gguf.ExportError, match="rotary pairs"):
         lora_gguf.permute_rows_for_rope(np.zeros((10, 2)), 3)
 
@@ -61,8 +59,7 @@ def test_rope_permutation_rejects_rows_that_are_not_heads_of_pairs():
     ("base_model.model.model.layers.7.mlp.gate_proj.lora_B.weight", ("blk.7.ffn_gate.weight", "b")),
 ])
 def test_peft_names_map_to_llama_cpp_names(peft_name, expected):
-    import lora_gguf
-
+    from tuning import lora_gguf
     assert lora_gguf.gguf_name(peft_name) == expected
 
 
@@ -73,8 +70,7 @@ def test_peft_names_map_to_llama_cpp_names(peft_name, expected):
     "base_model.model.model.layers.0.input_layernorm.weight",
 ])
 def test_tensors_llama_cpp_would_refuse_are_rejected_with_the_reason(peft_name):
-    import lora_gguf
-
+    from tuning import lora_gguf
     with pytest.raises(lora_gguf.ExportError, match="modules_to_save"):
         lora_gguf.gguf_name(peft_name)
 
@@ -82,8 +78,7 @@ def test_tensors_llama_cpp_would_refuse_are_rejected_with_the_reason(peft_name):
 # ----------------------------------------------------------------------------- GGUF files
 
 def test_adapter_file_has_the_metadata_names_and_shapes_llama_cpp_checks(tmp_path):
-    import lora_gguf
-
+    from tuning import lora_gguf
     shape = lora_gguf.LlamaShape(n_layer=2, n_head=2, n_head_kv=1)
     state = small_state()
     path = lora_gguf.write_adapter(tmp_path / "a.gguf", state, alpha=4.0, shape=shape,
@@ -115,8 +110,7 @@ def test_adapter_file_has_the_metadata_names_and_shapes_llama_cpp_checks(tmp_pat
 
 
 def test_export_is_deterministic(tmp_path):
-    import lora_gguf
-
+    from tuning import lora_gguf
     shape = lora_gguf.LlamaShape(2, 2, 1)
     first = lora_gguf.write_adapter(tmp_path / "1.gguf", small_state(), alpha=4, shape=shape)
     second = lora_gguf.write_adapter(tmp_path / "2.gguf", small_state(), alpha=4, shape=shape)
@@ -124,8 +118,7 @@ def test_export_is_deterministic(tmp_path):
 
 
 def test_an_exported_adapter_is_shared_data_like_the_kits_other_files_not_private(tmp_path):
-    import lora_gguf
-
+    from tuning import lora_gguf
     path = lora_gguf.write_adapter(tmp_path / "a.gguf", small_state(), alpha=4, shape=lora_gguf.LlamaShape(2, 2, 1))
     assert oct(path.stat().st_mode & 0o777) == "0o644"
 
@@ -140,8 +133,7 @@ def test_an_exported_adapter_is_shared_data_like_the_kits_other_files_not_privat
     (lambda s: s.clear(), "no LoRA weights"),
 ])
 def test_a_bad_state_is_refused_and_the_old_file_is_kept(tmp_path, break_state, message):
-    import lora_gguf
-
+    from tuning import lora_gguf
     shape = lora_gguf.LlamaShape(2, 2, 1)
     path = lora_gguf.write_adapter(tmp_path / "a.gguf", small_state(), alpha=4, shape=shape)
     good = path.read_bytes()
@@ -154,8 +146,7 @@ def test_a_bad_state_is_refused_and_the_old_file_is_kept(tmp_path, break_state, 
 
 
 def test_a_layer_beyond_the_base_model_is_refused(tmp_path):
-    import lora_gguf
-
+    from tuning import lora_gguf
     with pytest.raises(lora_gguf.ExportError, match="has 1"):
         lora_gguf.write_adapter(tmp_path / "a.gguf", small_state(n_layer=2), alpha=4,
                                 shape=lora_gguf.LlamaShape(1, 2, 1))
@@ -277,7 +268,7 @@ def test_tune_without_a_corpus_says_how_to_build_one(tmp_path, capsys):
 # ----------------------------------------------------------------------------- the corpus
 
 def _corpus_parts():
-    import llm
+    from backends import llm
     import mldt
     import sim
     return llm, mldt, sim

@@ -15,9 +15,8 @@ import numpy as np
 import pytest
 
 import fetch
-import lora_gguf
-import tune
-
+from tuning import lora_gguf
+from tuning import tune
 GEMMA = fetch.MODELS["gemma3-270m"]
 pytestmark = pytest.mark.model
 needs_gemma = pytest.mark.skipif(not GEMMA.path.exists(),

@@ -8,19 +8,21 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import importlib.util
 import json
 
 import pytest
 
-torch = pytest.importorskip("torch")
-pytest.importorskip("transformers")
-pytest.importorskip("peft")
-pytest.importorskip("gguf")
+# Looked up, not imported: importing torch, transformers and peft takes seconds, which every test run
+# (and every xdist worker) would pay at collection even where all it runs here is the torch-free test.
+_MISSING = [name for name in ("torch", "transformers", "peft", "gguf") if importlib.util.find_spec(name) is None]
+if _MISSING:
+    pytest.skip(f"needs the [train] extra ({', '.join(_MISSING)} not installed)", allow_module_level=True)
 
-import checkpoints  # noqa: E402
+from tuning import checkpoints  # noqa: E402
 import fetch  # noqa: E402
-import corpus as corpus_module  # noqa: E402  (`corpus` is the fixture below)
-import tune  # noqa: E402
+from tuning import corpus as corpus_module  # noqa: E402  (`corpus` is the fixture below)
+from tuning import tune  # noqa: E402
 
 if not fetch.MODELS[fetch.DEFAULT_MODEL].path.exists():
     pytest.skip("the default model is not fetched (make model)", allow_module_level=True)
@@ -109,6 +111,7 @@ def test_a_resumed_run_gives_the_same_weights_and_curve_as_one_that_never_stoppe
                         log=lambda _: None)
     assert second.resumed_from == 3 and second.steps == 4
 
+    import torch
     a, b = tune.lora_state(straight_model), tune.lora_state(resumed_model)
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
     curve = lambda work: [(e["step"], e["lr"], e["loss"], e["tokens"])
@@ -128,6 +131,7 @@ def test_capping_the_forward_passes_keeps_the_objective(base, corpus, tmp_path):
         tune.train(model, base[1], examples, [], dataclasses.replace(config, pass_tokens=cap),
                    tmp_path / str(cap), threads=1, log=lambda _: None)
         runs[cap] = (tune.lora_state(model), checkpoints.read_loss_log(tmp_path / str(cap) / "loss.jsonl"))
+    import torch
     (whole, whole_curve), (split, split_curve) = runs[None], runs[1]
     # Adam magnifies rounding in near-zero gradients (measured: 2e-4 at most, on weights up to 0.05)
     assert all(torch.allclose(whole[k], split[k], rtol=0, atol=1e-3) for k in whole)
@@ -159,8 +163,7 @@ def test_the_exported_adapter_answers_in_llama_cpp_as_the_torch_model_does(base,
 
 
 def test_tune_method_writes_the_adapter_and_a_manifest_saying_where_it_came_from(base, corpus, tmp_path):
-    import lora_gguf
-
+    from tuning import lora_gguf
     config = tune.TrainConfig(**{**TINY.__dict__, "epochs": 0.5})
     manifest = tune.tune_method("mldt", config, corpus_dir=corpus, work_dir=tmp_path / "work",
                                 out_dir=tmp_path, threads=1, verify_examples=1, verify_tokens=16,

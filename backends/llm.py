@@ -3,11 +3,11 @@
 Every backend answers `complete(prompt, max_tokens, stop=(), grammar=None) -> Completion` and describes
 itself with `identity()`: a JSON-able dict naming the kind, the model and its sha256, the adapter and its
 sha256, and every generation setting. A completion's `key` is the sha256 of (identity, prompt, max_tokens,
-stop, grammar); the transcript store (transcripts.py) records completions under that key and replays them, which is how
-`make reproduce` rebuilds tables without running a model. backends.py opens a backend by name (a
-model alias or .gguf path, an http(s) URL for llm_http.py, replay:FILE; `parallel=K` opens a llama.cpp
-model for K concurrent calls, decoded together by llm_batch.py) and checks its settings. This module
-knows nothing of VirtualHome; llama_cpp is imported only when a llama.cpp model is opened.
+stop, grammar); the transcript store (transcripts.py) records completions under that key and replays them,
+which is how `make reproduce` rebuilds tables without running a model. `SETTINGS` is the one table of
+the settings' ranges, which every backend's constructor checks (`checked`); opening.py opens a backend
+by name. This module knows nothing of VirtualHome; llama_cpp is imported only when a llama.cpp model
+is opened.
 
 Decoding is greedy (temperature 0) with the seed passed on every call, so an answer does not depend on
 the calls before it. `repeat_penalty` (default 1.0) applies llama.cpp's penalty; to mimic Hugging Face's
@@ -22,8 +22,9 @@ import collections
 import contextlib
 import ctypes
 import functools
-import hashlib
+import inspect
 import json
+import math
 import os
 import sys
 import tempfile
@@ -35,9 +36,9 @@ from typing import Any, Callable, Mapping, Sequence
 
 import fetch
 import kit
-import llm_prefix
-import runaway
-from grammar import GrammarError
+from backends import prefixes
+from backends import runaway
+from backends.grammar import GrammarError
 
 DEFAULT_N_CTX = 8192          # SmolLM2's training context; MLDT prompts with demos run 1-3k tokens
 
@@ -104,11 +105,66 @@ class Completion:
 
 
 # ----------------------------------------------------------------------------------------------------
+# settings
+
+MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
+_INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
+_LOOP = runaway.SETTING
+# Backend setting -> (kind, lowest, highest, refused value or None); None bounds are open. Every
+# backend's constructor checks its arguments against this one table (`checked`), and open_backend
+# the settings that reach no constructor; null passes where the constructor's default is null.
+SETTINGS = {
+    "n_ctx": (_INT, 16, MAX_N_CTX, None), "n_batch": (_INT, 1, MAX_N_CTX, None),
+    "threads": (_INT, 1, 1024, None), "threads_batch": (_INT, 1, 1024, None),
+    "temperature": (_NUMBER, 0, 100, None), "top_k": (_INT, 0, None, None), "top_p": (_NUMBER, 0, 1, None),
+    "min_p": (_NUMBER, 0, 1, None), "repeat_penalty": (_NUMBER, 0.01, 100, None),
+    "penalty_last_n": (_INT, -1, None, 0),          # -1: the whole context; 0 would penalise nothing
+    "seed": (_INT, 0, 2**32 - 1, None), "adapter_scale": (_NUMBER, -100, 100, None),
+    "timeout": (_NUMBER, 0.001, None, None), "retries": (_INT, 0, 100, None), "backoff": (_NUMBER, 0, None, None),
+    "max_backoff": (_NUMBER, 0, None, None), "parallel": (_INT, 1, 256, None),
+    "prefix_cache": (_INT, 0, 1048576, None), "loop_stop": (_LOOP, None, None, None),
+    **{name: (_TEXT, None, None, None) for name in (
+        "model", "adapter", "api", "api_key_env", "model_sha256", "expected_sha256", "record", "live",
+        "dialect", "adapter_sha256")},
+}
+
+
+def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
+    """An LLMError naming the setting and what it takes, unless `value` fits SETTINGS[name]."""
+    if name not in SETTINGS or (value is None and null_ok):
+        return
+    kind, low, high, refused = SETTINGS[name]
+    if kind == _TEXT:
+        fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
+        allowed = "a non-empty string"
+    elif kind == _LOOP:
+        fits, allowed = runaway.is_setting(value), _LOOP
+    else:
+        fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
+            and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \
+            and value != refused
+        allowed = f"{kind} " + (f"from {low} to {high}" if high is not None else f"of at least {low}") \
+            + (f" other than {refused}" if refused is not None else "")
+    if not fits:
+        raise LLMError(f"setting {name}={json.dumps(value, default=str)} is not allowed: {name} takes {allowed}"
+                       + (" (or null for the default)" if null_ok else ""))
+
+
+def checked(init: Callable) -> Callable:
+    """A backend's `__init__` that first checks each argument it is given against SETTINGS."""
+    signature = inspect.signature(init)
+
+    @functools.wraps(init)
+    def check_then_init(self, *args, **kwargs):
+        for name, value in signature.bind(self, *args, **kwargs).arguments.items():
+            if name in SETTINGS:
+                check_setting(name, value, null_ok=signature.parameters[name].default is None)
+        init(self, *args, **kwargs)
+    return check_then_init
+
+
+# ----------------------------------------------------------------------------------------------------
 # keys, checksums
-
-def canonical_json(value: Any) -> bytes:
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
-
 
 def transcript_key(identity: Mapping, prompt: str, max_tokens: int, stop: Sequence[str] = (),
                    grammar: str | None = None, until: Until | None = None) -> str:
@@ -118,7 +174,7 @@ def transcript_key(identity: Mapping, prompt: str, max_tokens: int, stop: Sequen
                "stop": list(stop), "grammar": grammar}
     if until is not None:
         request["until"] = until.name
-    return hashlib.sha256(canonical_json(request)).hexdigest()
+    return kit.sha256_json(request)
 
 
 @functools.lru_cache(maxsize=64)
@@ -306,27 +362,20 @@ class LlamaBackend(Backend):
     decoding and `threads_batch` for prompt processing (default: `default_threads()`, and
     threads_batch follows threads). Thread counts and n_batch do not change greedy outputs, so they
     are not part of the identity; nor does `prefix_cache` (MB of saved KV states restored by prefix,
-    llm_prefix.py; 0 turns it off), measured byte-identical. A registry model whose entry turns
+    prefixes.py; 0 turns it off), measured byte-identical. A registry model whose entry turns
     weight repacking off (Gemma 3, `fetch.ModelFile.repack`; found by sha256, so a path works too)
     is loaded without it and says so in its identity (`repack: false`). `loop_stop`: the runaway
     stop (runaway.py), True for the registry model's rule (`fetch.ModelFile.loop_stop`; runaway.RULE
     for a model not in it), a name of runaway.RULES for that rule, False off.
     """
 
+    @checked
     def __init__(self, model: str | os.PathLike = fetch.DEFAULT_MODEL, adapter: str | os.PathLike | None = None,
                  adapter_scale: float = 1.0, n_ctx: int = DEFAULT_N_CTX, threads: int | None = None,
                  threads_batch: int | None = None, n_batch: int = 512, temperature: float = 0.0,
                  top_k: int = 40, top_p: float = 0.95, min_p: float = 0.05, repeat_penalty: float = 1.0,
                  penalty_last_n: int = -1, seed: int = 0, expected_sha256: str | None = None,
-                 loop_stop: bool | str = True, prefix_cache: int = llm_prefix.DEFAULT_MB):
-        if n_ctx < 16:
-            raise LLMError(f"n_ctx={n_ctx} is too small; use the model's context or a few thousand tokens")
-        if penalty_last_n == 0 or penalty_last_n < -1:
-            raise LLMError(f"penalty_last_n={penalty_last_n}: use -1 (whole context) or a positive count")
-        if repeat_penalty <= 0 or temperature < 0:
-            raise LLMError("repeat_penalty must be > 0 and temperature >= 0")
-        if isinstance(prefix_cache, bool) or not isinstance(prefix_cache, int) or prefix_cache < 0:
-            raise LLMError(f"prefix_cache={prefix_cache!r}: use a whole number of MB for saved KV states (0 turns it off)")
+                 loop_stop: bool | str = True, prefix_cache: int = prefixes.DEFAULT_MB):
         path, expected, hint = _resolve_model(model, expected_sha256)
         _check_gguf(path, "model file", hint)
         sha = file_sha256(path)
@@ -355,17 +404,15 @@ class LlamaBackend(Backend):
         self.repack = registered.repack if registered else True
         if not self.repack:                # absent when on: llama.cpp's default, every shipped SmolLM2 run
             self._identity["repack"] = False
-        if not runaway.is_setting(loop_stop):
-            raise LLMError(f"loop_stop {loop_stop!r}: give {runaway.SETTING}")
         model_rule = registered.loop_stop if registered else runaway.RULE
         self.loop_stop = model_rule if loop_stop is True else loop_stop or None
         if self.loop_stop:                 # absent when off: the identities recorded before it existed
             self._identity["loop_stop"] = self.loop_stop
         self.llama = self._load(path, adapter_path, float(adapter_scale), int(n_batch))
         self._grammars: dict[str, Any] = {}
-        # saved KV states restored by prefix (llm_prefix.py); in the identity only if they could change answers
-        self._prefix = llm_prefix.PrefixCache(self.llama, prefix_cache) if prefix_cache else None
-        if prefix_cache and not llm_prefix.IDENTICAL:
+        # saved KV states restored by prefix (prefixes.py); in the identity only if they could change answers
+        self._prefix = prefixes.PrefixCache(self.llama, prefix_cache) if prefix_cache else None
+        if prefix_cache and not prefixes.IDENTICAL:
             self._identity["prefix_cache"] = prefix_cache
 
     def _load(self, path: Path, adapter: Path | None, scale: float, n_batch: int):
@@ -539,7 +586,7 @@ class LlamaBackend(Backend):
                 llama.close()
 
 
-def _ask(backend: Backend, prompt, max_tokens, stop, grammar, until) -> Completion:
+def ask(backend: Backend, prompt, max_tokens, stop=(), grammar=None, until=None) -> Completion:
     """`backend.complete`, passing `until` only when there is one (backends written before it existed
     take four arguments)."""
     if until is None:

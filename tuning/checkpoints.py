@@ -16,7 +16,7 @@ import shutil
 from dataclasses import dataclass
 from pathlib import Path
 
-from corpus import TuneError, dump_json
+from tuning.corpus import TuneError, dump_json
 from kit import staged_dir, write_atomic
 
 # Settings a resume may change: they do not change what is optimized (pass_tokens only how the

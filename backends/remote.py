@@ -24,8 +24,9 @@ import urllib.request
 from pathlib import Path
 
 import fetch
-import runaway
-from llm import Backend, Completion, LLMError, PromptTooLong, canonical_json, cut_when_decided, file_sha256
+import kit
+from backends import runaway
+from backends.llm import Backend, Completion, LLMError, PromptTooLong, checked, cut_when_decided, file_sha256
 
 RETRY_STATUS = {429, 500, 502, 503, 504}
 # Server dialects: setting -> (its default, the request fields that carry it). "local": llama.cpp's
@@ -60,6 +61,7 @@ class HTTPBackend(Backend):
     (one per token on llama-cpp-python's server, a lower bound where it joins some) and tokens in 0.
     """
 
+    @checked
     def __init__(self, url: str, model: str | None = None, api: str = "completions", dialect: str | None = None,
                  api_key_env: str = "OPENAI_API_KEY", timeout: float = 300.0, retries: int = 4,
                  backoff: float = 1.0, max_backoff: float = 30.0, temperature: float | None = None,
@@ -107,8 +109,6 @@ class HTTPBackend(Backend):
             if value is not None and not (len(value) == 64 and all(c in "0123456789abcdef" for c in value)):
                 raise LLMError(f"{name}={value!r}: give the file's sha256, 64 lowercase hex digits (sha256sum FILE)")
         registered = next((m for m in fetch.MODELS.values() if m.sha256 == model_sha256), None)
-        if not runaway.is_setting(loop_stop):
-            raise LLMError(f"loop_stop {loop_stop!r}: give {runaway.SETTING}")
         self.loop_stop = (registered.loop_stop if registered else runaway.RULE) if loop_stop is True \
             else loop_stop or None
         self._identity = {"kind": "openai-http", "api": api, "model": served, "model_sha256": model_sha256,
@@ -126,7 +126,7 @@ class HTTPBackend(Backend):
         key = os.environ.get(self.api_key_env)
         if key:
             headers["Authorization"] = f"Bearer {key}"
-        data = canonical_json(body) if body is not None else None
+        data = kit.canonical_json(body).encode("utf-8") if body is not None else None
         for attempt in range(self.retries + 1):
             wait = min(self.max_backoff, self.backoff * 2 ** attempt)
             try:

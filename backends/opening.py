@@ -4,83 +4,39 @@
 `open_backend(spec, **settings)`:
 
     smollm2-135m | path/to/model.gguf     llama.cpp through llama-cpp-python (llm.LlamaBackend)
-    http://host:port[/v1]                 an OpenAI-compatible server (llm_http.HTTPBackend)
+    http://host:port[/v1]                 an OpenAI-compatible server (remote.HTTPBackend)
     replay:path/to/file.jsonl.gz          recorded completions (live=SPEC computes and records misses)
 
-and `record=FILE` wraps any of them in a recorder. Every setting is checked against `SETTINGS`, so a
-bad `--set` value is a message naming the setting and its range.
+and `record=FILE` wraps any of them in a recorder. Every setting is checked against `llm.SETTINGS`
+(by the backend's constructor, or here where none takes it), so a bad `--set` value is a message
+naming the setting and its range.
 """
 from __future__ import annotations
 
 import inspect
 import json
-import math
-import os
 import sys
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Sequence
 
 import fetch
-import runaway
-from grammar import GrammarError
-from llm import Backend, LlamaBackend, LLMError
-from transcripts import RecordingBackend, ReplayBackend, TranscriptStore, merge_stores
-from llm_batch import BatchedLlamaBackend
-from llm_http import HTTPBackend
-
-MAX_N_CTX = 131072   # SmolLM2 has 8192; far more only fails to allocate the KV cache, which looks like a bad model
-_INT, _NUMBER, _TEXT = "an integer", "a number", "a string"
-_LOOP = runaway.SETTING
-# Backend setting -> (kind, lowest, highest); None bounds are open. LlamaBackend's and HTTPBackend's
-# (llm_http.py) settings share these names; null passes where the backend's own default is null.
-SETTINGS = {
-    "n_ctx": (_INT, 16, MAX_N_CTX), "n_batch": (_INT, 1, MAX_N_CTX), "threads": (_INT, 1, 1024),
-    "threads_batch": (_INT, 1, 1024), "temperature": (_NUMBER, 0, 100), "top_k": (_INT, 0, None),
-    "top_p": (_NUMBER, 0, 1), "min_p": (_NUMBER, 0, 1), "repeat_penalty": (_NUMBER, 0.01, 100),
-    "penalty_last_n": (_INT, -1, None), "seed": (_INT, 0, 2**32 - 1), "adapter_scale": (_NUMBER, -100, 100),
-    "timeout": (_NUMBER, 0.001, None), "retries": (_INT, 0, 100), "backoff": (_NUMBER, 0, None),
-    "max_backoff": (_NUMBER, 0, None), "model": (_TEXT, None, None), "adapter": (_TEXT, None, None),
-    "api": (_TEXT, None, None), "api_key_env": (_TEXT, None, None), "model_sha256": (_TEXT, None, None),
-    "expected_sha256": (_TEXT, None, None), "record": (_TEXT, None, None), "live": (_TEXT, None, None),
-    "loop_stop": (_LOOP, None, None), "parallel": (_INT, 1, 256), "prefix_cache": (_INT, 0, 1048576),
-    "dialect": (_TEXT, None, None), "adapter_sha256": (_TEXT, None, None),
-}
+from backends.grammar import GrammarError
+from backends.llm import Backend, LlamaBackend, LLMError, check_setting
+from backends.transcripts import RecordingBackend, ReplayBackend, TranscriptStore, merge_stores
+from backends.batched import BatchedLlamaBackend
+from backends.remote import HTTPBackend
 
 
-def check_setting(name: str, value: Any, null_ok: bool = False) -> None:
-    """An LLMError naming the setting and what it takes, unless `value` fits SETTINGS[name]."""
-    if name not in SETTINGS or (value is None and null_ok):
-        return
-    kind, low, high = SETTINGS[name]
-    if kind == _TEXT:
-        fits = isinstance(value, (str, os.PathLike)) and str(value) != ""
-        allowed = "a non-empty string"
-    elif kind == _LOOP:
-        fits, allowed = runaway.is_setting(value), _LOOP
-    else:
-        fits = isinstance(value, (int, float) if kind == _NUMBER else int) and not isinstance(value, bool) \
-            and math.isfinite(value) and (low is None or value >= low) and (high is None or value <= high) \
-            and not (name == "penalty_last_n" and value == 0)
-        allowed = f"{kind} " + (f"from {low} to {high}" if high is not None else f"of at least {low}") \
-            + (" other than 0" if name == "penalty_last_n" else "")
-    if not fits:
-        raise LLMError(f"setting {name}={json.dumps(value, default=str)} is not allowed: {name} takes {allowed}"
-                       + (" (or null for the default)" if null_ok else ""))
-
-
-def _check(cls, settings: dict, positional: int = 1) -> None:
-    """An LLMError unless `cls` takes every one of `settings`, each within its range (SETTINGS)."""
-    parameters = inspect.signature(cls).parameters
-    accepted = list(parameters)[positional:]
+def _check_names(cls, settings: dict, positional: int = 1) -> None:
+    """An LLMError unless `cls` takes every one of `settings` (their values it checks itself)."""
+    accepted = list(inspect.signature(cls).parameters)[positional:]
     unknown = sorted(set(settings) - set(accepted))
     if unknown:
         raise LLMError(f"{cls.__name__} does not take {', '.join(unknown)}; it takes {', '.join(accepted)}")
-    for name, value in settings.items():
-        check_setting(name, value, null_ok=parameters[name].default is None)
 
 
 def _construct(cls, *args, **settings):
-    _check(cls, settings, len(args))
+    _check_names(cls, settings, len(args))
     return cls(*args, **settings)
 
 
@@ -90,7 +46,7 @@ def open_backend(spec: str, **settings) -> Backend:
     `record=FILE` records every completion; with `replay:FILE`, `live=SPEC` answers and records the
     calls the file lacks (other settings then go to that live backend), and without `live` the
     settings pick one of the recorded backends (e.g. `repeat_penalty=1.1`). `parallel=K` (K > 1)
-    opens a llama.cpp model as llm_batch.BatchedLlamaBackend, which decodes K concurrent calls together.
+    opens a llama.cpp model as batched.BatchedLlamaBackend, which decodes K concurrent calls together.
     """
     for name in ("record", "live"):
         check_setting(name, settings.get(name), null_ok=True)
@@ -110,8 +66,8 @@ def open_backend(spec: str, **settings) -> Backend:
     elif spec.startswith(("http://", "https://")):
         backend = _construct(HTTPBackend, spec, **settings)
     elif spec in fetch.MODELS or spec.endswith(".gguf") or Path(spec).is_file():
-        if parallel > 1:                               # several calls at once, one batch (llm_batch.py)
-            _check(LlamaBackend, settings)
+        if parallel > 1:                               # several calls at once, one batch (batched.py)
+            _check_names(LlamaBackend, settings)
             backend = BatchedLlamaBackend(spec, slots=parallel, **settings)
         else:
             backend = _construct(LlamaBackend, spec, **settings)

@@ -37,14 +37,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
-import checkpoints
+from tuning import checkpoints
 import fetch
 import backends
-import lora_gguf
-from corpus import (CORPUS_DIR, CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,
+from tuning import lora_gguf
+from tuning.corpus import (CORPUS_DIR, CORPUS_METHODS, TuneError, _methods, corpus_checksum, dump_json,
                     example_text, load_examples, select_tasks, sha256_file)
 from kit import ROOT, staged_dir, write_atomic
-from lora_gguf import TARGET_MODULES
+from tuning.lora_gguf import TARGET_MODULES
 
 ADAPTERS_DIR = ROOT / "adapters"
 WORK_DIR = ROOT / "results" / "tune"
@@ -689,7 +689,7 @@ def tune_method(method: str, config: TrainConfig, corpus_dir: Path | None = None
         "corpus": str(corpus_dir.relative_to(ROOT)) if corpus_dir.is_relative_to(ROOT) else corpus_dir.name,
         "corpus_manifest_sha256": checksum,
         "hyperparameters": dataclasses.asdict(config),
-        "lora_targets": list(__import__("lora_gguf").TARGET_MODULES),
+        "lora_targets": list(TARGET_MODULES),
         "precision": result.precision,
         "threads": result.threads,
         "train_examples": result.examples,

@@ -9,7 +9,6 @@ reproduce` rebuilds every table without running a model.
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import os
 import struct
@@ -21,9 +20,10 @@ from pathlib import Path
 from typing import Mapping, Sequence
 
 import fetch
-import runaway
-from llm import (Backend, Completion, LlamaBackend, PromptTooLong, TranscriptError, TranscriptMissing, Until, _ask, canonical_json,
-                 cut_when_decided, transcript_key)
+from backends import runaway
+from backends.llm import (Backend, Completion, LlamaBackend, PromptTooLong, TranscriptError, TranscriptMissing, Until, ask,
+                          cut_when_decided, transcript_key)
+from kit import canonical_json, sha256_json
 
 # Each record is its own gzip member, so `zcat FILE` prints JSON lines. The member's FEXTRA field
 # (subfield "MT", as BGZF does with "BC") carries the member's size, a record type byte and the
@@ -62,7 +62,7 @@ def _record_problem(record, kind: bytes, key: bytes) -> str | None:
         return f"is not a {_KINDS[kind]} record, as its header says"
     if kind == b"i":
         identity = record.get("identity")
-        if not isinstance(identity, dict) or hashlib.sha256(canonical_json(identity)).digest() != key:
+        if not isinstance(identity, dict) or bytes.fromhex(sha256_json(identity)) != key:
             return "holds an identity that does not match its header's key"
         return None
     if record.get("key") != key.hex():
@@ -238,7 +238,7 @@ class TranscriptStore:
 
     @_locked
     def _append(self, kind: bytes, key: bytes, record: dict) -> None:
-        payload = canonical_json(record) + b"\n"
+        payload = (canonical_json(record) + "\n").encode("utf-8")
         member = _member(kind, key, payload)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
@@ -264,7 +264,7 @@ class TranscriptStore:
             os.close(fd)                               # closing releases the lock
 
     def add_identity(self, identity: Mapping) -> str:
-        raw = hashlib.sha256(canonical_json(dict(identity))).digest()
+        raw = bytes.fromhex(sha256_json(dict(identity)))
         if raw not in self._identity_at:
             self._append(b"i", raw, {"type": "identity", "identity": dict(identity)})
         return raw.hex()
@@ -367,7 +367,7 @@ class RecordingBackend(Backend):
 
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         try:
-            completion = _ask(self.inner, prompt, max_tokens, stop, grammar, until)
+            completion = ask(self.inner, prompt, max_tokens, stop, grammar, until)
         except PromptTooLong as err:
             self.store.add(self.key(prompt, max_tokens, stop, grammar, until), self._identity_id, prompt,
                            max_tokens, stop, grammar, error=err)
@@ -460,7 +460,7 @@ class ReplayBackend(Backend):
             return Completion(record["text"], record["tokens_in"], record["tokens_out"], record["seconds"],
                               record["finish_reason"], key)
         if self.fallback is not None:
-            return replace(_ask(self.fallback, prompt, max_tokens, stop, grammar, until), key=key)
+            return replace(ask(self.fallback, prompt, max_tokens, stop, grammar, until), key=key)
         first_line = prompt.strip().splitlines()[0][:80] if prompt.strip() else ""
         raise TranscriptMissing(
             f"{self.store.path} has no completion with key {key} (prompt of {len(prompt)} characters "

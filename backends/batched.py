@@ -38,8 +38,7 @@ import types
 import numpy as np
 
 import fetch
-import llm
-
+from backends import llm
 # bench/bench_batch.py (results/bench/batch.json): 300 of 300 batched completions of the base model
 # byte-identical to sequential ones, 49,842 generated tokens, 8 slots.
 IDENTICAL = True
@@ -274,7 +273,7 @@ class BatchedLlamaBackend(llm.Backend):
     def __init__(self, model=fetch.DEFAULT_MODEL, slots: int = 4, **settings):
         if not isinstance(slots, int) or slots < 1:
             raise llm.LLMError(f"slots must be a whole number >= 1, not {slots!r}")
-        self.sequential = llm.LlamaBackend(model, **settings)     # settings checked by backends.open_backend
+        self.sequential = llm.LlamaBackend(model, **settings)     # which checks the settings
         self._identity = self.sequential.identity()
         if not IDENTICAL:
             self._identity["decoding"] = "batched"
@@ -288,7 +287,7 @@ class BatchedLlamaBackend(llm.Backend):
     def complete(self, prompt, max_tokens, stop=(), grammar=None, until=None):
         if grammar is not None or not self._batched:
             with self._sequential_lock:
-                return llm._ask(self.sequential, prompt, max_tokens, stop, grammar, until)
+                return llm.ask(self.sequential, prompt, max_tokens, stop, grammar, until)
         view = copy.copy(self.sequential)
         view.llama, view._identity = _BatchedLlama(self.sequential.llama, self._scheduler), self._identity
         view._prefix = None              # the scheduler's slots reuse prefixes; the saved states are the Llama's

@@ -22,7 +22,7 @@ from typing import Any, Callable, Sequence
 
 import datagen
 import backends
-import llm
+from backends import llm
 import mldt
 import sim
 from kit import DATA_DIR, LLM_METHODS, sha256_file, write_atomic
