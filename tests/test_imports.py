@@ -83,6 +83,29 @@ def test_no_kit_import_inside_a_function():
     assert inside == []
 
 
+def dynamic_imports(source: str) -> list[tuple[int, str]]:
+    """(line, name) of every `__import__("x")` or `importlib.import_module("x")` with a literal name."""
+    found = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.args[0].value, str):
+            func = node.func
+            name = func.id if isinstance(func, ast.Name) else func.attr if isinstance(func, ast.Attribute) else ""
+            if name in ("__import__", "import_module"):
+                found.append((node.lineno, node.args[0].value))
+    return sorted(found)
+
+
+def test_no_module_imports_by_a_literal_string():
+    """A module named in a string escapes the checks above and goes stale unnoticed when it moves (an
+    import statement says the same thing and is checked)."""
+    assert dynamic_imports('x = __import__("kit").ROOT\nimportlib.import_module("tuning.tune")\n') == \
+        [(1, "kit"), (2, "tuning.tune")]
+    found = [f"{m}: line {line} imports {name!r}" for m in sorted(MODULES)
+             for line, name in dynamic_imports(FILES[m].read_text(encoding="utf-8"))]
+    assert found == []
+
+
 def test_the_cycle_finder_finds_a_circle():
     assert cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": set()}) == ["a", "b", "c", "a"]
     assert cycle({"a": {"b"}, "b": set()}) is None
