@@ -20,6 +20,7 @@ adapter and no demos (the paper's main setting), each adapter with its own trans
 """
 from __future__ import annotations
 
+import json
 import shutil
 import sys
 import time
@@ -364,9 +365,25 @@ def _shown(path: Path) -> Path:
         return path
 
 
+def _spans_sets(run_dir: Path) -> bool:
+    """Whether a run is of an assignment that spans sets (`mldt grade --planners`): no row of the
+    paper's tables. A manifest that cannot be read is left for load_run to report."""
+    try:
+        settings = json.loads((run_dir / evaluate.MANIFEST).read_text(encoding="utf-8"))["settings"]
+        return settings.get("dataset") is None and "assignment" in settings
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+
+
 def cmd_report(args) -> int:
     dirs = sorted({d for root in args.runs for d in ([root] if (root / evaluate.MANIFEST).exists()
                                                      else evaluate.find_runs(root))})
+    spanning = [d for d in dirs if _spans_sets(d)]
+    if spanning:
+        print(f"note: left out {len(spanning)} run(s) of an assignment across sets, which are no row of the "
+              f"paper's tables ({', '.join(map(str, spanning[:3]))}{', ...' if len(spanning) > 3 else ''}); "
+              "`mldt grade` reports them", file=sys.stderr)
+        dirs = [d for d in dirs if d not in spanning]
     if not dirs:
         print(f"error: no run directories under {', '.join(map(str, args.runs))}; run `mldt eval` "
               f"or `mldt reproduce` first", file=sys.stderr)

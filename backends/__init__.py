@@ -9,6 +9,7 @@ The package's files share private names; everything else uses what this file exp
     prefixes.py     saved KV states restored by prompt prefix (`prefix_cache=MB`)
     remote.py       an OpenAI-compatible server (HTTPBackend)
     transcripts.py  the transcript store, recording and replay
+    compat.py       the older transcript-key names a replay still finds (DecidedKeys)
     runaway.py      the stop for a completion that repeats itself
     grammar.py      GBNF grammars for constrained decoding
 """

@@ -432,3 +432,23 @@ def test_a_name_mismatch_is_a_record_diagnostic_and_counted_in_the_error_breakdo
     cells = {("mismatch", "n0"): {"indistribution": {"records": [record, unity, unity]}}}
     header, rows = report.error_table(cells)
     assert rows[0][header.index("name mismatch (tasks)")] == "2"
+
+
+def test_report_leaves_out_an_assignments_run_across_sets_and_builds_the_rest(tmp_path, capsys):
+    """`mldt grade --planners` writes runs of an assignment, with no single set: a folder holding one
+    must not stop `mldt report` over its parent."""
+    import cli
+    import runs
+    runs.evaluate_dataset("indistribution", "oracle", None, tmp_path / "runs" / "oracle" / "indistribution",
+                          limit=2, progress=False)
+    across = tmp_path / "runs" / "grades" / "runs" / "rule_planner"
+    across.mkdir(parents=True)
+    manifest = json.loads((tmp_path / "runs" / "oracle" / "indistribution" / "manifest.json").read_text())
+    manifest["settings"] = {k: v for k, v in manifest["settings"].items() if k != "dataset"} | {"assignment": "hw"}
+    (across / "manifest.json").write_text(json.dumps(manifest))
+    (across / "records.jsonl").write_text("")
+    assert cli.main(["report", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "report")]) == 0
+    err = capsys.readouterr().err
+    assert "left out 1 run(s) of an assignment across sets" in err and "rule_planner" in err
+    assert (tmp_path / "report" / "report.html").exists()
+
