@@ -20,7 +20,6 @@ adapter and no demos (the paper's main setting), each adapter with its own trans
 """
 from __future__ import annotations
 
-import json
 import shutil
 import sys
 import time
@@ -369,10 +368,10 @@ def _spans_sets(run_dir: Path) -> bool:
     """Whether a run is of an assignment that spans sets (`mldt grade --planners`): no row of the
     paper's tables. A manifest that cannot be read is left for load_run to report."""
     try:
-        settings = json.loads((run_dir / evaluate.MANIFEST).read_text(encoding="utf-8"))["settings"]
-        return settings.get("dataset") is None and "assignment" in settings
-    except (OSError, ValueError, KeyError, TypeError):
+        settings = evaluate.read_manifest(run_dir / evaluate.MANIFEST, "").get("settings")
+    except RunError:
         return False
+    return isinstance(settings, dict) and settings.get("dataset") is None and "assignment" in settings
 
 
 def cmd_report(args) -> int:
