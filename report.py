@@ -450,8 +450,7 @@ def readme_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     """SR and Exe pooled, one row per row of the report: by model (the smaller first), the rows with demos
     before the fine-tuned ones, then by method; the README's results table."""
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
-    tuned = lambda k: any(p.startswith("+") for p in k[1].split(", ")[1:])      # noqa: E731
-    keys = sorted(cells, key=lambda k: (model_of(k) != NO_MODEL, ordered_model(model_of(k)), tuned(k),
+    keys = sorted(cells, key=lambda k: (model_of(k) != NO_MODEL, ordered_model(model_of(k)), is_tuned(k),
                                         rank.get(k[0], len(rank)), k[0], k[1]))
     rows = []
     for key in keys:
@@ -459,6 +458,122 @@ def readme_table(cells: dict) -> tuple[list[str], list[list[str]]]:
         rows.append([model_label(model_of(key)), pages.method_label(key[0]), readme_config(key[1]), str(m["n"]),
                      fmt(m["sr"]), fmt(m["exe"])])
     return README_HEAD, rows
+
+
+# ----------------------------------------------------------------------------- the paper's claims
+
+BASELINES = ("embodied", "react")
+LOW_SR = 5.0        # claim 3: a baseline "almost fails" on LongTasks below this SR (%)
+KEEPS = 0.5         # claim 3: MLDT "holds" there if it keeps at least this share of its pooled SR
+CLAIMS_NOTE = (f"Every number is SR (%) of a fine-tuned row (its model's own adapter, no demos) on all 400 "
+               f"tasks. Claim 1's large margin is the paper's smallest lead over the better baseline (its "
+               f"Table 2); claim 3: a baseline below {LOW_SR:g} % SR on LongTasks almost fails, and MLDT holds "
+               f"if it keeps at least {KEEPS:.0%} of its pooled SR there; claim 5: the weaker model is the one "
+               f"whose better baseline scores lower.")
+
+
+def is_tuned(key) -> bool:
+    """Whether a row runs a LoRA adapter (its configuration names one with +)."""
+    return any(p.startswith("+") for p in key[1].split(", ")[1:])
+
+
+def tuned_rows(cells: dict) -> dict[str, dict[str, tuple]]:
+    """{model: {method: key}}: each model's fine-tuned rows without demos that cover all 400 tasks. A
+    method with two such rows on one model (two adapters) has neither, as a claim needs one row each."""
+    found: dict[str, dict[str, list]] = {}
+    for key in ordered_keys(cells):
+        if is_tuned(key) and "N=0" in key[1].split(", ") and not coverage_note(cells, key):
+            found.setdefault(model_of(key), {}).setdefault(key[0], []).append(key)
+    return {model: {m: keys[0] for m, keys in rows.items() if len(keys) == 1} for model, rows in found.items()}
+
+
+def tuned_sr(cells: dict, rows: dict, method: str, dataset: str | None = None) -> float:
+    records = cells[rows[method]][dataset]["records"] if dataset else pooled(cells, rows[method])
+    return metrics(records)["sr"]
+
+
+def paper_smallest_lead(paper: dict) -> float:
+    table = paper["table2"]["rows"]
+    return min(m[0] - max(e[0], r[0]) for m, e, r in zip(table["mldt"], table["embodied"], table["react"]))
+
+
+def claim_cells(cells: dict, rows: dict, methods: Sequence[str], judge: Callable) -> tuple[str, str]:
+    """A claim's numbers and verdict for one model, or why it is not measured."""
+    missing = [pages.method_label(m) for m in methods if m not in rows]
+    if missing:
+        return "-", f"not measured: no fine-tuned {', '.join(missing)} row on all 400 tasks"
+    return judge({m: tuned_sr(cells, rows, m) for m in methods}, {m: tuned_sr(cells, rows, m, "longtasks")
+                                                                   for m in methods})
+
+
+def judge_margin(smallest: float) -> Callable:
+    def judge(sr: dict, _long: dict) -> tuple[str, str]:
+        lead = sr["mldt"] - max(sr["embodied"], sr["react"])
+        numbers = f"MLDT {fmt(sr['mldt'])}, Embodied {fmt(sr['embodied'])}, ReAct {fmt(sr['react'])}"
+        if lead <= 0:
+            return numbers, "does not hold"
+        return numbers, ("holds" if lead >= smallest else
+                         f"the order holds; the lead, {fmt(lead)} points, is below the paper's smallest, {fmt(smallest)}")
+    return judge
+
+
+def judge_embodied(sr: dict, _long: dict) -> tuple[str, str]:
+    return (f"Embodied {fmt(sr['embodied'])}, ReAct {fmt(sr['react'])}",
+            "holds" if sr["embodied"] > sr["react"] else "does not hold")
+
+
+def judge_long(sr: dict, long: dict) -> tuple[str, str]:
+    numbers = (f"LongTasks: MLDT {fmt(long['mldt'])} (pooled {fmt(sr['mldt'])}), Embodied "
+               f"{fmt(long['embodied'])}, ReAct {fmt(long['react'])}")
+    fail = all(long[m] < LOW_SR for m in BASELINES)
+    holds = long["mldt"] > 0 and long["mldt"] >= KEEPS * sr["mldt"]
+    return numbers, ("holds" if fail and holds else "the baselines fail, but MLDT does not hold" if fail
+                     else "does not hold: a baseline does not fail")
+
+
+def judge_ablations(sr: dict, _long: dict) -> tuple[str, str]:
+    numbers = f"MLDT {fmt(sr['mldt'])}, MLDT-goal {fmt(sr['mldt-goal'])}, MLDT-task {fmt(sr['mldt-task'])}"
+    above = sr["mldt"] > max(sr["mldt-goal"], sr["mldt-task"])
+    goal_more = sr["mldt-goal"] < sr["mldt-task"]
+    return numbers, ("holds" if above and goal_more else
+                     "MLDT is above both, but removing the goal level costs no more than removing the task level"
+                     if above else "does not hold: an ablation reaches MLDT")
+
+
+def claim_gain_by_strength(cells: dict, by_model: dict) -> list[str]:
+    """Claim 5 across the models that have all three rows: MLDT's lead over its better baseline, the
+    models from the weakest (the lower better baseline) up; it holds if the lead shrinks at each step."""
+    gains = []
+    for model, rows in by_model.items():
+        if all(m in rows for m in ("mldt",) + BASELINES):
+            best = max(tuned_sr(cells, rows, m) for m in BASELINES)
+            gains.append((best, tuned_sr(cells, rows, "mldt") - best, model_label(model)))
+    gains.sort()
+    numbers = "; ".join(f"{label}: +{fmt(gain)} over {fmt(best)}" for best, gain, label in gains) or "-"
+    if len(gains) < 2:
+        return ["all models", numbers, "not measured: needs two models with fine-tuned MLDT, Embodied and ReAct rows"]
+    shrinks = all(a[1] > b[1] for a, b in zip(gains, gains[1:]))
+    return ["all models", numbers, "holds" if shrinks else "does not hold"]
+
+
+def claims_table(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
+    """The paper's five claims on each model's fine-tuned rows: numbers and verdict per model (claim 5
+    across them); the criteria are CLAIMS_NOTE's."""
+    by_model = tuned_rows(cells)
+    per_model = [
+        ("1. MLDT beats Embodied and ReAct by a large margin (Table 2)", ("mldt",) + BASELINES,
+         judge_margin(paper_smallest_lead(paper))),
+        ("2. Embodied beats ReAct (finding 2)", BASELINES, judge_embodied),
+        ("3. On LongTasks the baselines almost fail while MLDT holds (Fig. 6)", ("mldt",) + BASELINES, judge_long),
+        ("4. MLDT beats both ablations, and the goal level matters more: MLDT-goal below MLDT-task (Fig. 8)",
+         ("mldt", "mldt-goal", "mldt-task"), judge_ablations),
+    ]
+    models = sorted(by_model, key=ordered_model)
+    rows = [[claim, model_label(model), *claim_cells(cells, by_model[model], methods, judge)]
+            for claim, methods, judge in per_model for model in models]
+    rows.append(["5. MLDT gains more over the baselines on the weaker model (finding 4)",
+                 *claim_gain_by_strength(cells, {m: by_model[m] for m in models})])
+    return ["claim", "model", "SR % (fine-tuned, all 400 tasks)", "verdict"], rows
 
 
 # ----------------------------------------------------------------------------- table output
@@ -545,6 +660,7 @@ def build_report(run_dirs: Sequence[str | os.PathLike], out_dir: str | os.PathLi
          "the recorded live time), kit seconds the rest (prompts, retrieval, parsing, execution)."),
         ("steps", "SR (%) by min-steps bin, pooled (the numbers of Figure 7)", steps_table(cells),
          ONLY_A_FIGURE),
+        ("claims", "The paper's claims on the kit's fine-tuned rows", claims_table(cells, paper), CLAIMS_NOTE),
     ]
     drawn = figure_rows(cells)
     figures = [

@@ -21,7 +21,7 @@ from conftest import SETTINGS, chromium, png_pixels, reference_backend, tiny_tas
 
 FIGURES = ("fig_table2", "fig_table3", "fig6", "fig7", "fig8")
 SVG = "{http://www.w3.org/2000/svg}"
-TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "runs")
+TABLES = ("table1", "table2", "table3", "per_dataset", "errors", "costs", "steps", "claims", "runs")
 
 
 def tiny_set(dataset):
