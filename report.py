@@ -549,7 +549,8 @@ def claim_gain_by_strength(cells: dict, by_model: dict) -> list[str]:
             best = max(tuned_sr(cells, rows, m) for m in BASELINES)
             gains.append((best, tuned_sr(cells, rows, "mldt") - best, model_label(model)))
     gains.sort()
-    numbers = "; ".join(f"{label}: +{fmt(gain)} over {fmt(best)}" for best, gain, label in gains) or "-"
+    numbers = "; ".join(f"{label}: MLDT +{fmt(gain)} over the better baseline's {fmt(best)}"
+                        for best, gain, label in gains) or "-"
     if len(gains) < 2:
         return ["all models", numbers, "not measured: needs two models with fine-tuned MLDT, Embodied and ReAct rows"]
     shrinks = all(a[1] > b[1] for a, b in zip(gains, gains[1:]))
