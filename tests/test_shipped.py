@@ -57,7 +57,7 @@ def test_the_shipped_pools_hold_every_demo_a_sample_of_the_training_split_render
         assert built[name] and missing == [], f"stale demo pool {name} ({missing[:3]}): rebuild it with `mldt demos`"
 
 
-AWAITING_ROWS: set[str] = {"gemma3-270m-mldt-goal.gguf"}
+AWAITING_ROWS: set[str] = {"gemma3-270m-mldt-goal.gguf", "gemma3-270m-mldt-task.gguf"}
 
 
 def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
