@@ -477,19 +477,19 @@ def is_tuned(key) -> bool:
     return any(p.startswith("+") for p in key[1].split(", ")[1:])
 
 
-def tuned_rows(cells: dict) -> dict[str, dict[str, tuple]]:
-    """{model: {method: key}}: each model's fine-tuned rows without demos that cover all 400 tasks. A
-    method with two such rows on one model (two adapters) has neither, as a claim needs one row each."""
+def tuned_scores(cells: dict) -> dict[str, dict[str, tuple[float, float]]]:
+    """{model: {method: (pooled SR, LongTasks SR)}} of each model's fine-tuned rows without demos that
+    cover all 400 tasks. A method with two such rows on one model (two adapters) has neither, as a
+    claim needs one row each."""
     found: dict[str, dict[str, list]] = {}
     for key in ordered_keys(cells):
         if is_tuned(key) and "N=0" in key[1].split(", ") and not coverage_note(cells, key):
             found.setdefault(model_of(key), {}).setdefault(key[0], []).append(key)
-    return {model: {m: keys[0] for m, keys in rows.items() if len(keys) == 1} for model, rows in found.items()}
 
-
-def tuned_sr(cells: dict, rows: dict, method: str, dataset: str | None = None) -> float:
-    records = cells[rows[method]][dataset]["records"] if dataset else pooled(cells, rows[method])
-    return metrics(records)["sr"]
+    def scores(key) -> tuple[float, float]:
+        return metrics(pooled(cells, key))["sr"], metrics(cells[key]["longtasks"]["records"])["sr"]
+    return {model: {m: scores(keys[0]) for m, keys in rows.items() if len(keys) == 1}
+            for model, rows in found.items()}
 
 
 def paper_smallest_lead(paper: dict) -> float:
@@ -497,13 +497,13 @@ def paper_smallest_lead(paper: dict) -> float:
     return min(m[0] - max(e[0], r[0]) for m, e, r in zip(table["mldt"], table["embodied"], table["react"]))
 
 
-def claim_cells(cells: dict, rows: dict, methods: Sequence[str], judge: Callable) -> tuple[str, str]:
-    """A claim's numbers and verdict for one model, or why it is not measured."""
-    missing = [pages.method_label(m) for m in methods if m not in rows]
+def claim_cells(scores: dict, methods: Sequence[str], judge: Callable) -> tuple[str, str]:
+    """A claim's numbers and verdict for one model (`scores`: its tuned_scores), or why it is not
+    measured."""
+    missing = [pages.method_label(m) for m in methods if m not in scores]
     if missing:
         return "-", f"not measured: no fine-tuned {', '.join(missing)} row on all 400 tasks"
-    return judge({m: tuned_sr(cells, rows, m) for m in methods}, {m: tuned_sr(cells, rows, m, "longtasks")
-                                                                   for m in methods})
+    return judge({m: scores[m][0] for m in methods}, {m: scores[m][1] for m in methods})
 
 
 def judge_margin(smallest: float) -> Callable:
@@ -512,8 +512,8 @@ def judge_margin(smallest: float) -> Callable:
         numbers = f"MLDT {fmt(sr['mldt'])}, Embodied {fmt(sr['embodied'])}, ReAct {fmt(sr['react'])}"
         if lead <= 0:
             return numbers, "does not hold"
-        return numbers, ("holds" if lead >= smallest else
-                         f"the order holds; the lead, {fmt(lead)} points, is below the paper's smallest, {fmt(smallest)}")
+        return numbers, ("holds" if lead >= smallest else f"the order holds; the lead, {fmt(lead)} points, "
+                                                          f"is below the paper's smallest, {fmt(smallest)}")
     return judge
 
 
@@ -540,14 +540,15 @@ def judge_ablations(sr: dict, _long: dict) -> tuple[str, str]:
                      if above else "does not hold: an ablation reaches MLDT")
 
 
-def claim_gain_by_strength(cells: dict, by_model: dict) -> list[str]:
-    """Claim 5 across the models that have all three rows: MLDT's lead over its better baseline, the
-    models from the weakest (the lower better baseline) up; it holds if the lead shrinks at each step."""
+def claim_gain_by_strength(by_model: dict) -> list[str]:
+    """Claim 5 across the models (tuned_scores) that have all three rows: MLDT's lead over its better
+    baseline, the models from the weakest (the lower better baseline) up; it holds if the lead shrinks
+    at each step."""
     gains = []
-    for model, rows in by_model.items():
-        if all(m in rows for m in ("mldt",) + BASELINES):
-            best = max(tuned_sr(cells, rows, m) for m in BASELINES)
-            gains.append((best, tuned_sr(cells, rows, "mldt") - best, model_label(model)))
+    for model, scores in by_model.items():
+        if all(m in scores for m in ("mldt",) + BASELINES):
+            best = max(scores[m][0] for m in BASELINES)
+            gains.append((best, scores["mldt"][0] - best, model_label(model)))
     gains.sort()
     numbers = "; ".join(f"{label}: MLDT +{fmt(gain)} over the better baseline's {fmt(best)}"
                         for best, gain, label in gains) or "-"
@@ -560,7 +561,7 @@ def claim_gain_by_strength(cells: dict, by_model: dict) -> list[str]:
 def claims_table(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
     """The paper's five claims on each model's fine-tuned rows: numbers and verdict per model (claim 5
     across them); the criteria are CLAIMS_NOTE's."""
-    by_model = tuned_rows(cells)
+    by_model = tuned_scores(cells)
     per_model = [
         ("1. MLDT beats Embodied and ReAct by a large margin (Table 2)", ("mldt",) + BASELINES,
          judge_margin(paper_smallest_lead(paper))),
@@ -570,10 +571,10 @@ def claims_table(cells: dict, paper: dict) -> tuple[list[str], list[list[str]]]:
          ("mldt", "mldt-goal", "mldt-task"), judge_ablations),
     ]
     models = sorted(by_model, key=ordered_model)
-    rows = [[claim, model_label(model), *claim_cells(cells, by_model[model], methods, judge)]
+    rows = [[claim, model_label(model), *claim_cells(by_model[model], methods, judge)]
             for claim, methods, judge in per_model for model in models]
     rows.append(["5. MLDT gains more over the baselines on the weaker model (finding 4)",
-                 *claim_gain_by_strength(cells, {m: by_model[m] for m in models})])
+                 *claim_gain_by_strength({m: by_model[m] for m in models})])
     return ["claim", "model", "SR % (fine-tuned, all 400 tasks)", "verdict"], rows
 
 
