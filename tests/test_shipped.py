@@ -57,9 +57,6 @@ def test_the_shipped_pools_hold_every_demo_a_sample_of_the_training_split_render
         assert built[name] and missing == [], f"stale demo pool {name} ({missing[:3]}): rebuild it with `mldt demos`"
 
 
-AWAITING_ROWS: set[str] = {"gemma3-270m-mldt-goal.gguf", "gemma3-270m-mldt-task.gguf"}
-
-
 def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
     manifests = sorted(reproduce.ADAPTERS_DIR.glob("*.json"))
     assert {json.loads(p.read_text(encoding="utf-8"))["method"] for p in manifests} == {
@@ -68,11 +65,9 @@ def test_adapter_manifests_and_fine_tuned_runs_name_the_shipped_adapter_files():
         manifest = json.loads(path.read_text(encoding="utf-8"))
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / manifest["adapter"]) == manifest["adapter_sha256"], path
     tuned = [(name, m["backend"]) for name, _, m, _ in reproduce.shipped_runs() if m["backend"].get("adapter")]
-    # every fine-tuned run names a shipped adapter, and every shipped adapter has runs, but those whose
-    # row is still being run (issue 49: trained in one session, its 400 tasks live in the next)
-    assert {backend["adapter"] for _, backend in tuned} | AWAITING_ROWS == \
+    # every fine-tuned run names a shipped adapter, and every shipped adapter has runs
+    assert {backend["adapter"] for _, backend in tuned} == \
         {json.loads(p.read_text(encoding="utf-8"))["adapter"] for p in manifests}
-    assert not AWAITING_ROWS & {backend["adapter"] for _, backend in tuned}      # a row shipped: drop it here
     for name, backend in tuned:
         assert llm.file_sha256(reproduce.ADAPTERS_DIR / backend["adapter"]) == backend["adapter_sha256"], name
 
