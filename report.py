@@ -434,12 +434,17 @@ README_TABLE = "readme_table.md"
 README_HEAD = ["model", "method", "configuration", "tasks", "SR %", "Exe %"]
 
 
+def is_tuned(config: str) -> bool:
+    """Whether a configuration (config_label) runs a LoRA adapter: it names one with +."""
+    return any(p.startswith("+") for p in config.split(", ")[1:])
+
+
 def readme_config(config: str) -> str:
     """A configuration (config_label) in words: tuning and demos first, then anything else it names."""
     parts = config.split(", ")
     if parts[0] == NO_MODEL:
         return "no model (the upper bound)"
-    tuned = any(p.startswith("+") for p in parts[1:])
+    tuned = is_tuned(config)
     demos = next((p[2:] for p in parts[1:] if p.startswith("N=")), "0")
     said = "no demos" if demos == "0" else f"N={demos} demos"
     rest = [p for p in parts[1:] if not p.startswith(("+", "N="))]
@@ -450,7 +455,7 @@ def readme_table(cells: dict) -> tuple[list[str], list[list[str]]]:
     """SR and Exe pooled, one row per row of the report: by model (the smaller first), the rows with demos
     before the fine-tuned ones, then by method; the README's results table."""
     rank = {m: i for i, m in enumerate(METHOD_ORDER)}
-    keys = sorted(cells, key=lambda k: (model_of(k) != NO_MODEL, ordered_model(model_of(k)), is_tuned(k),
+    keys = sorted(cells, key=lambda k: (model_of(k) != NO_MODEL, ordered_model(model_of(k)), is_tuned(k[1]),
                                         rank.get(k[0], len(rank)), k[0], k[1]))
     rows = []
     for key in keys:
@@ -472,18 +477,13 @@ CLAIMS_NOTE = (f"Every number is SR (%) of a fine-tuned row (its model's own ada
                f"whose better baseline scores lower.")
 
 
-def is_tuned(key) -> bool:
-    """Whether a row runs a LoRA adapter (its configuration names one with +)."""
-    return any(p.startswith("+") for p in key[1].split(", ")[1:])
-
-
 def tuned_scores(cells: dict) -> dict[str, dict[str, tuple[float, float]]]:
     """{model: {method: (pooled SR, LongTasks SR)}} of each model's fine-tuned rows without demos that
     cover all 400 tasks. A method with two such rows on one model (two adapters) has neither, as a
     claim needs one row each."""
     found: dict[str, dict[str, list]] = {}
     for key in ordered_keys(cells):
-        if is_tuned(key) and "N=0" in key[1].split(", ") and not coverage_note(cells, key):
+        if is_tuned(key[1]) and "N=0" in key[1].split(", ") and not coverage_note(cells, key):
             found.setdefault(model_of(key), {}).setdefault(key[0], []).append(key)
 
     def scores(key) -> tuple[float, float]:
